@@ -1,0 +1,56 @@
+"""The jsoft command line: `python -m experiments.run STAGE [options]`.
+
+Each stage lives in `experiments/stages/<stage>.py` and exposes `add_arguments(parser)` and
+`run(args) -> int`. Stages read the previous stage's files in the run folder and write their own.
+Errors raised on purpose (`jsoft.errors.JsoftError`) are printed as one line and exit with status 2.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# Pipeline order; `all` runs the stages of PIPELINE that exist, in this order.
+PIPELINE = ["data", "fit", "ae", "pose", "regress", "eval"]
+TOOLS = ["body", "motion", "demo", "export", "bench"]
+
+
+def _available(name: str) -> bool:
+    return importlib.util.find_spec(f"experiments.stages.{name}") is not None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m experiments.run", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="stage", required=True)
+    for name in PIPELINE + TOOLS + ["all"]:
+        if name != "all" and not _available(name):
+            continue
+        if name == "all":
+            p = sub.add_parser("all", help="run every pipeline stage in order")
+            from experiments.stages import all as all_stage  # noqa: A004
+
+            all_stage.add_arguments(p)
+            continue
+        module = importlib.import_module(f"experiments.stages.{name}")
+        p = sub.add_parser(name, help=(module.__doc__ or "").strip().splitlines()[0] if module.__doc__ else None)
+        module.add_arguments(p)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from jsoft.errors import JsoftError
+
+    args = build_parser().parse_args(argv)
+    module = importlib.import_module(f"experiments.stages.{args.stage}")
+    try:
+        return int(module.run(args) or 0)
+    except JsoftError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted: rerun the same command to resume", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
