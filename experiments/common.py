@@ -1,0 +1,105 @@
+"""What every stage shares: standard arguments, config + run folder setup, metrics.json, input checks."""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+from experiments.config import dump, load_config
+from jsoft.errors import InputError, StageOrderError
+
+DEFAULT_CONFIG = "experiments/configs/default.yaml"
+
+
+def add_stage_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", default=DEFAULT_CONFIG, help="run config (YAML); default: %(default)s")
+    parser.add_argument("--out", default=None, help="run folder (default: runs/<config name>)")
+    parser.add_argument("--force", action="store_true", help="redo the stage even if its outputs exist")
+
+
+def resolve_config_path(path: str | None) -> str | None:
+    """Configs named like the packaged ones also resolve from any working folder."""
+    if path is None or os.path.exists(path):
+        return path
+    packaged = Path(__file__).parent / "configs" / Path(path).name
+    return str(packaged) if packaged.exists() else path
+
+
+def setup(args: argparse.Namespace, stage: str) -> tuple[dict, Path]:
+    """Validated config and the run folder (created; the resolved config written to config.yaml)."""
+    cfg = load_config(resolve_config_path(getattr(args, "config", None)))
+    run = Path(args.out) if getattr(args, "out", None) else Path("runs") / cfg["name"]
+    run.mkdir(parents=True, exist_ok=True)
+    (run / "logs").mkdir(exist_ok=True)
+    write_text(run / "config.yaml", dump(cfg))
+    return cfg, run
+
+
+def write_text(path: Path, text: str) -> None:
+    """Atomic text write: a temp file in the same folder renamed over the target."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def read_metrics(run: Path) -> dict:
+    path = Path(run) / "metrics.json"
+    if not path.exists():
+        return {}
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise InputError(path, f"not valid JSON ({err})") from None
+
+
+def update_metrics(run: Path, stage: str, values: dict) -> dict:
+    """Replace this stage's part of metrics.json, leaving the other stages' parts alone."""
+    metrics = read_metrics(run)
+    metrics[stage] = values
+    write_text(Path(run) / "metrics.json", json.dumps(metrics, indent=2, sort_keys=False, default=_jsonable))
+    return metrics
+
+
+def _jsonable(x):
+    try:
+        import numpy as np
+
+        if isinstance(x, np.generic):
+            return x.item()
+        if isinstance(x, np.ndarray):
+            return x.tolist()
+    except ImportError:  # pragma: no cover
+        pass
+    raise TypeError(f"{type(x).__name__} is not JSON serialisable")
+
+
+def require(run: Path, paths, stage: str) -> None:
+    """Raise StageOrderError when an input of this stage is missing, naming the stage that makes it."""
+    missing = [str(p) for p in ([paths] if isinstance(paths, (str, Path)) else paths) if not (Path(run) / p).exists()]
+    if missing:
+        raise StageOrderError(f"{run}: missing {', '.join(missing)}; run `python -m experiments.run {stage}` first")
+
+
+def load_body(cfg: dict):
+    """The run's body model: the embedded default or a user's model file."""
+    import jsoft.body as jb
+
+    return jb.default() if cfg["body"] == "default" else jb.load(cfg["body"])
+
+
+class Timer:
+    """`with Timer() as t: ...; t.s` — wall time in seconds."""
+
+    def __enter__(self):
+        self.t0 = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc):
+        self.s = time.perf_counter() - self.t0
+        return False
