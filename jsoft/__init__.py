@@ -1,5 +1,15 @@
-"""jsoft: learned soft-tissue dynamics for parametric human bodies, in JAX (after SoftSMPL, EG 2020)."""
+"""jsoft: learned soft-tissue dynamics for parametric human bodies, in JAX (after SoftSMPL, EG 2020).
+
+The public surface:
+    jsoft.descriptor(params, theta, trans, fps) -> gamma      motion descriptor
+    jsoft.apply(params, gamma, beta) -> offsets               GRU regressor + soft-tissue decoder
+    jsoft.step(params, state, gamma_t, beta) -> (state, offsets_t)   streaming form
+    jsoft.animate(params, body, beta, theta, trans, fps) -> posed vertices with soft tissue
+    jsoft.save(path, params, meta) / jsoft.load(path) -> (params, meta)
+and the packages jsoft.body (body models), jsoft.motion, jsoft.sim, jsoft.fit, jsoft.models.
+"""
 from jsoft import body, errors
+from jsoft.api import animate, apply, descriptor, init_state, load, save, step
 
 __version__ = "0.1.0"
-__all__ = ["body", "errors"]
+__all__ = ["body", "errors", "descriptor", "apply", "step", "init_state", "animate", "save", "load"]

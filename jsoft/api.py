@@ -1,0 +1,99 @@
+"""The small public surface: descriptor, apply, step, animate, save, load.
+
+A trained model is one plain param tree,
+    {"pose_ae": E_pose/E_mesh/D_mesh params (absent for the raw-theta ablation),
+     "regressor": GRU regressor params (normalisation statistics inside),
+     "soft_ae": E_soft/D_soft params},
+and a small metadata dict (fps the model was trained at, sizes, provenance) saved beside it by `save`.
+Everything `apply` needs is in the params, so JAX users can compose `jsoft.apply(params, gamma, beta)`
+inside their own jitted code.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jsoft import checkpoint
+from jsoft.body import Body, skin
+from jsoft.errors import InputError
+from jsoft.models import descriptor as _descriptor
+from jsoft.models import regressor, soft_ae
+
+MODEL_FORMAT = "jsoft-model-1"
+MODEL_FPS = 60.0
+
+
+def descriptor(params, theta, trans, fps: float = MODEL_FPS):
+    """Motion descriptor gamma (..., T, D) of theta (..., T, K, 3), trans (..., T, 3) metres at `fps`.
+
+    Uses the model's pose encoder (or the raw pose feature when the model has none: the ablation).
+    The model runs at 60 fps: resample other rates first (`jsoft.motion.resample`).
+    """
+    pose = params.get("pose_ae")
+    return _descriptor.descriptor(pose, theta, trans, fps, raw_theta=pose is None)
+
+
+def apply(params, gamma, beta):
+    """Soft-tissue offsets (..., T, V, 3) in rest space for gamma (..., T, D) and beta (..., B).
+
+    GRU state zero at t = 0; leading dims are avatars and broadcast between gamma and beta.
+    """
+    z, _ = regressor.apply(params["regressor"], gamma, beta)
+    return soft_ae.decode(params["soft_ae"], z)
+
+
+def init_state(params, batch_shape=()):
+    """Zero GRU state (*batch_shape, H) for `step`: the start of a sequence."""
+    return jnp.zeros(tuple(batch_shape) + (regressor.state_size(params["regressor"]),), jnp.float32)
+
+
+def step(params, state, gamma_t, beta):
+    """Streaming form of `apply`: (state (..., H), gamma_t (..., D), beta (..., B)) -> (state, offsets (..., V, 3)).
+
+    Starting from `init_state` and feeding gamma frame by frame gives the same numbers as `apply`.
+    """
+    state, z = regressor.step(params["regressor"], state, gamma_t, beta)
+    return state, soft_ae.decode(params["soft_ae"], z)
+
+
+def animate(params, body: Body, beta, theta, trans, fps: float = MODEL_FPS):
+    """Posed vertices (T, V, 3) with soft tissue: skin(body, beta, theta, trans, apply(...)).
+
+    theta (T, K, 3), trans (T, 3) at `fps`; other rates are resampled to the model's 60 fps and the
+    offsets interpolated back to the input frame times.
+    """
+    theta = jnp.asarray(theta, jnp.float32)
+    trans = jnp.asarray(trans, jnp.float32)
+    beta = jnp.asarray(beta, jnp.float32)
+    if abs(float(fps) - MODEL_FPS) > 1e-6:
+        from jsoft.motion import resample
+
+        th60, tr60 = resample(theta, trans, fps, MODEL_FPS)
+        off60 = apply(params, descriptor(params, th60, tr60, MODEL_FPS), beta)
+        t_in = np.arange(theta.shape[0]) / float(fps)
+        t60 = np.arange(off60.shape[0]) / MODEL_FPS
+        idx = np.clip(np.searchsorted(t60, t_in, side="right") - 1, 0, len(t60) - 1)
+        nxt = np.minimum(idx + 1, len(t60) - 1)
+        w = np.clip((t_in - t60[idx]) * MODEL_FPS, 0.0, 1.0)[:, None, None]
+        offsets = off60[idx] * (1 - w) + off60[nxt] * w
+    else:
+        offsets = apply(params, descriptor(params, theta, trans, fps), beta)
+    return skin(body, beta, theta, trans, offsets)
+
+
+def save(path, params, meta=None) -> None:
+    """Write a model (or any param tree) as msgpack with its metadata, atomically."""
+    meta = dict(meta or {})
+    meta.setdefault("format", MODEL_FORMAT)
+    checkpoint.save(path, jax.tree_util.tree_map(np.asarray, params), meta)
+
+
+def load(path):
+    """Read a model written by `save`: (params, meta). Params come back as jax arrays."""
+    params, meta = checkpoint.load(path)
+    if meta.get("format") == MODEL_FORMAT:
+        for key in ("regressor", "soft_ae"):
+            if key not in params:
+                raise InputError(path, f"model file has no '{key}' params", "a model.msgpack written by `regress`")
+    return jax.tree_util.tree_map(jnp.asarray, params), meta
