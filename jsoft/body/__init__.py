@@ -16,13 +16,7 @@ from jsoft.body.lbs import (
     vertex_transforms,
 )
 from jsoft.body.model import Body, kinematic_levels, make_meta
-
-
-def default() -> Body:
-    """The embedded CC0 default body (built from MakeHuman assets; see jsoft/body/assets/LICENSE.md)."""
-    from jsoft.body.default import default as _default
-
-    return _default()
+from jsoft.body.default import default  # noqa: E402  (after io: default.py reads files with it)
 
 
 __all__ = [
