@@ -103,3 +103,31 @@ class Timer:
     def __exit__(self, *exc):
         self.s = time.perf_counter() - self.t0
         return False
+
+
+def repo_root() -> Path:
+    return Path(__file__).resolve().parents[1]
+
+
+def mocap_folder(value: str | None = None) -> Path:
+    """Folder of BVH clips: the config's value, $JSOFT_MOCAP, or the shared CMU set beside the checkout."""
+    candidates = [value] if value else []
+    candidates += [os.environ.get("JSOFT_MOCAP"), repo_root() / "jsoft" / "motion" / "clips",
+                   repo_root().parent / "shared" / "mocap" / "cmu"]
+    for c in candidates:
+        if c and Path(c).is_dir() and any(Path(c).glob("*.bvh*")):
+            return Path(c)
+    raise InputError(value or "mocap", "no folder of BVH clips found",
+                     "a folder given by the config or $JSOFT_MOCAP, or ../shared/mocap/cmu")
+
+
+def clip_files(folder: Path, names=None) -> list[Path]:
+    """The clips of a folder (sorted), optionally only those named (by stem, e.g. '09_10')."""
+    files = sorted(p for p in Path(folder).iterdir() if p.name.endswith((".bvh", ".bvh.gz")))
+    if names:
+        stems = {p.name.split(".")[0]: p for p in files}
+        missing = [n for n in names if n not in stems]
+        if missing:
+            raise InputError(folder, f"no clip named {', '.join(missing)}", "names of .bvh files in the folder")
+        files = [stems[n] for n in names]
+    return files
