@@ -100,7 +100,9 @@ def init(key, config: PoseAEConfig, body: Body, train_theta) -> dict:
     d_feat, p = feat.shape[-1], basis["basis"].shape[1]
     kp, km, kd = jax.random.split(key, 3)
     return {
-        "pose_norm": {"mean": jnp.asarray(feat.mean(0)), "std": jnp.asarray(feat.std(0) + 1e-3)},
+        # A floor on the scale (0.05 ~ 3 degrees) keeps nearly-constant, jittery joints (fingers, toes)
+        # from being blown up to unit variance, which would make theta_bar rough in time.
+        "pose_norm": {"mean": jnp.asarray(feat.mean(0)), "std": jnp.asarray(np.maximum(feat.std(0), 0.05))},
         "coef_scale": jnp.asarray(coef.std(0) + 1e-6, jnp.float32),
         "mesh_basis": basis,
         "e_pose": _init_mlp(kp, d_feat, config.latent, config),
