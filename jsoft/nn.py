@@ -140,10 +140,10 @@ def apply_residual_stack(params: Params, x: Array, config: ResidualConfig = Resi
 # ---------------------------------------------------------------------------------------------
 # GRU
 
-def _orthogonal(key: Array, n: int, dtype) -> Array:
-    """A random (n, n) orthogonal matrix (QR of a Gaussian, signs fixed so it is Haar-distributed)."""
-    q, r = jnp.linalg.qr(jax.random.normal(key, (n, n), jnp.float32))
-    return (q * jnp.sign(jnp.diagonal(r))).astype(dtype)
+def _orthogonal(key: Array, shape: tuple[int, ...], dtype) -> Array:
+    """Random orthogonal (..., n, n) matrices: QR of Gaussians, signs fixed so they are Haar-distributed."""
+    q, r = jnp.linalg.qr(jax.random.normal(key, shape, jnp.float32))
+    return (q * jnp.sign(jnp.diagonal(r, axis1=-2, axis2=-1))[..., None, :]).astype(dtype)
 
 
 def init_gru(key: Array, d_in: int, hidden: int, dtype=jnp.float32) -> Params:
@@ -156,7 +156,8 @@ def init_gru(key: Array, d_in: int, hidden: int, dtype=jnp.float32) -> Params:
     wi = init_dense(ki, d_in, 3 * hidden, bias=False, dtype=dtype)["w"]
     # Glorot over the whole (d_in, 3H) block is what Keras does; per-gate orthogonal for the recurrence
     # keeps the state's norm from growing or vanishing at the start of training.
-    wh = jnp.concatenate([_orthogonal(k, hidden, dtype) for k in jax.random.split(kh, 3)], axis=1)
+    gates = _orthogonal(kh, (3, hidden, hidden), dtype)  # one batched QR for the three gates
+    wh = jnp.concatenate([gates[0], gates[1], gates[2]], axis=1)
     zeros = jnp.zeros((3 * hidden,), dtype)
     return {"wi": wi, "bi": zeros, "wh": wh, "bh": zeros}
 
