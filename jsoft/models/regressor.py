@@ -22,7 +22,9 @@ class RegressorConfig(NamedTuple):
 
 
 def _stats(x, axes):
-    return {"mean": jnp.mean(x, axes), "std": jnp.std(x, axes) + 1e-4}
+    # The floor keeps features that barely vary in training (e.g. the root's up vector on level ground)
+    # from being multiplied by huge factors on new motions.
+    return {"mean": jnp.mean(x, axes), "std": jnp.maximum(jnp.std(x, axes), 1e-2)}
 
 
 def init(key, config: RegressorConfig, gamma, beta, z) -> dict:

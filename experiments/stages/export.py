@@ -1,0 +1,158 @@
+"""Export a motion animated with a trained model: PLY/OBJ sequence, PC2 point cache + rest OBJ, glTF (.glb)."""
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+
+from jsoft.errors import InputError, StageOrderError
+
+FORMATS = ("ply", "obj", "pc2", "glb")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--run", required=True, help="run folder with model.msgpack (and config.yaml for its body)")
+    parser.add_argument("--motion", required=True, help="motion clip: BVH, AMASS .npz, or a .npz of theta/trans/fps")
+    parser.add_argument("--beta", default=None, help="shape parameters b0,b1,... (the rest are 0; default: the mean shape);"
+                             " write --beta=-1,2 when the first is negative")
+    parser.add_argument("--out", required=True, help="output folder")
+    parser.add_argument("--frames", type=int, default=None, help="export only the first N frames (at 60 fps)")
+    parser.add_argument("--formats", default="ply,pc2,glb",
+                        help=f"comma-separated subset of {','.join(FORMATS)}"
+                             " (default: %(default)s; obj = an OBJ sequence)")
+    parser.add_argument("--name", default=None, help="base name of the files (default: the clip's name)")
+    parser.add_argument("--no-soft", action="store_true", help="skinning only, no soft tissue (for comparison)")
+    parser.add_argument("--gltf-normals", choices=("on", "off"), default="on",
+                        help="store per-frame normals in the .glb (smooth shading; doubles its size)")
+
+
+def parse_beta(text: str | None, num_betas: int) -> np.ndarray:
+    """'0.5,-1' -> (B,) float32 padded with zeros; InputError for bad numbers or too many values."""
+    beta = np.zeros(num_betas, np.float32)
+    if not text:
+        return beta
+    try:
+        values = [float(x) for x in text.replace(" ", "").split(",") if x != ""]
+    except ValueError:
+        raise InputError(None, f"--beta {text!r} is not a list of numbers",
+                         "comma-separated numbers, e.g. 1.5,-2") from None
+    if len(values) > num_betas:
+        raise InputError(None, f"--beta has {len(values)} values, the body has {num_betas} shape parameters",
+                         f"at most {num_betas} values")
+    if not np.all(np.isfinite(values)):
+        raise InputError(None, f"--beta {text!r} has a non-finite value", "finite numbers")
+    beta[:len(values)] = values
+    return beta
+
+
+def load_run(run: Path):
+    """(params, meta, body) of a run folder: model.msgpack and the body named in its config.yaml."""
+    import yaml
+
+    import jsoft
+    from experiments.common import load_body
+
+    run = Path(run)
+    model = run / "model.msgpack"
+    if not model.is_file():
+        raise StageOrderError(f"{model}: no trained model; run `python -m experiments.run regress` first")
+    params, meta = jsoft.load(model)
+    cfg = {"body": "default"}
+    if (run / "config.yaml").is_file():
+        try:
+            loaded = yaml.safe_load((run / "config.yaml").read_text()) or {}
+        except yaml.YAMLError as err:
+            raise InputError(run / "config.yaml", f"not valid YAML ({err})") from None
+        cfg["body"] = loaded.get("body", "default") if isinstance(loaded, dict) else "default"
+    body = load_body(cfg)
+    from jsoft.viz.viewer import check_model
+
+    check_model(params, body, model)
+    return params, meta, body
+
+
+def run(args: argparse.Namespace) -> int:
+    import jax
+    import jax.numpy as jnp
+
+    import jsoft
+    from jsoft.body import shaped
+    from jsoft.checkpoint import write_json
+    from jsoft.viz import export as E
+    from jsoft.viz.viewer import FPS, read_motion
+
+    formats = [f for f in args.formats.split(",") if f]
+    unknown = sorted(set(formats) - set(FORMATS))
+    if unknown or not formats:
+        raise InputError(None, f"--formats {args.formats!r}", f"a comma-separated subset of {','.join(FORMATS)}")
+    if args.frames is not None and args.frames < 1:
+        raise InputError(None, f"--frames {args.frames}", "at least 1")
+    t0 = time.perf_counter()
+    params, meta, body = load_run(Path(args.run))
+    beta = parse_beta(args.beta, body.num_betas)
+    theta, trans = read_motion(args.motion, body, beta, FPS, args.frames)
+    name = args.name or Path(args.motion).stem
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+
+    # What jsoft.animate does at the model's 60 fps, with the offsets kept for the colour map.
+    if args.no_soft:
+        offsets = np.zeros((len(theta), body.num_vertices, 3), np.float32)
+    else:
+        gamma = jax.jit(jsoft.descriptor, static_argnums=3)(params, jnp.asarray(theta), jnp.asarray(trans), FPS)
+        offsets = np.asarray(jax.jit(jsoft.apply)(params, gamma, jnp.asarray(beta)))
+    verts = posed(body, beta, theta, trans, offsets)
+    faces = np.asarray(body.faces)
+    rest = np.asarray(shaped(body, jnp.asarray(beta)))
+    vmax = E.robust_max(offsets)
+    files = {}
+    if "ply" in formats or "obj" in formats:
+        for fmt in ("ply", "obj"):
+            if fmt in formats:
+                colours = E.offset_colors(offsets, vmax) if fmt == "ply" else None
+                paths = E.write_sequence(out / f"{name}_{fmt}", verts, faces, colours, fmt=fmt, prefix=name)
+                files[f"{fmt}_sequence"] = {"folder": f"{name}_{fmt}", "files": len(paths),
+                                            "bytes": sum(p.stat().st_size for p in paths)}
+    if "pc2" in formats:
+        E.write_obj(out / f"{name}_rest.obj", rest, faces, name=name,
+                    comment="rest mesh (shaped, unposed) for the point cache; keep the vertex order")
+        E.write_pc2(out / f"{name}.pc2", verts, start_frame=0.0, sample_rate=1.0)
+        files["pc2"] = {"file": f"{name}.pc2", "bytes": (out / f"{name}.pc2").stat().st_size,
+                        "rest_obj": f"{name}_rest.obj"}
+    if "glb" in formats:
+        E.write_glb(out / f"{name}.glb", verts, faces, FPS, normals=args.gltf_normals == "on", name=name,
+                    extras={"motion": str(args.motion), "beta": beta.tolist()})
+        files["glb"] = {"file": f"{name}.glb", "bytes": (out / f"{name}.glb").stat().st_size,
+                        "chunks": int(np.ceil(max(len(verts) - 1, 1) / E.MAX_TARGETS))}
+    info = {"motion": str(args.motion), "run": str(args.run), "frames": int(len(verts)), "fps": FPS,
+            "seconds": len(verts) / FPS, "vertices": int(body.num_vertices), "beta": beta.tolist(),
+            "soft_tissue": not args.no_soft, "units": "m", "up": "+y", "forward": "+z",
+            "colour": {"quantity": "|offset| (rest space)", "map": "viridis", "min_m": 0.0, "max_m": vmax},
+            "offset_mm": {"mean": 1000 * float(np.linalg.norm(offsets, axis=-1).mean()),
+                          "max": 1000 * float(np.linalg.norm(offsets, axis=-1).max())},
+            "files": files, "model_meta": {k: v for k, v in meta.items() if isinstance(v, (str, int, float, bool))}}
+    write_json(out / "export.json", info)
+    sizes = ", ".join(f"{k} {v['bytes'] / 1e6:.1f} MB" for k, v in files.items())
+    print(f"exported {len(verts)} frames ({len(verts) / FPS:.1f} s at {FPS:g} fps) of {name} to {out}: {sizes} "
+          f"in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def posed(body, beta, theta, trans, offsets, chunk: int = 256) -> np.ndarray:
+    """skin(body, beta, theta, trans, offsets) -> (T, V, 3), in chunks of frames (one compile per chunk size)."""
+    import jax
+
+    from jsoft.body import skin
+
+    fn = jax.jit(lambda b, th, tr, off: skin(body, b, th, tr, off))
+    out = []
+    for s in range(0, len(theta), chunk):
+        th, tr, off = theta[s:s + chunk], trans[s:s + chunk], offsets[s:s + chunk]
+        n = len(th)
+        if n < chunk and len(theta) > chunk:  # pad the last chunk to the compiled size
+            pad = chunk - n
+            th, tr, off = (np.concatenate([a, np.repeat(a[-1:], pad, 0)]) for a in (th, tr, off))
+        out.append(np.asarray(fn(beta, th, tr, off))[:n])
+    return np.concatenate(out).astype(np.float32)

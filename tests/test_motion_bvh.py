@@ -1,0 +1,181 @@
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from jsoft.errors import InputError
+from jsoft.motion import CMU_UNIT, forward_kinematics, global_transforms, load_bvh
+from jsoft.motion.bvh import snap_fps
+
+
+def shared_dir() -> Path | None:
+    for cand in (os.environ.get("JSOFT_SHARED"), Path(__file__).resolve().parents[1] / ".." / "shared"):
+        if cand and (Path(cand) / "mocap" / "cmu").is_dir():
+            return Path(cand)
+    return None
+
+
+SHARED = shared_dir()
+needs_shared = pytest.mark.skipif(SHARED is None, reason="../shared/mocap/cmu not available (set JSOFT_SHARED)")
+
+# A small hierarchy exercising the format: position channels on a non-root joint, per-joint channel
+# orders, a joint without channels, End Sites, tabs and trailing spaces, CRLF line ends, ".0333333".
+SMALL = """HIERARCHY
+ROOT Pelvis
+{
+\tOFFSET 0.0 0.0 0.0 \t
+\tCHANNELS 6 Xposition Yposition Zposition Zrotation Yrotation Xrotation  
+\tJOINT Spine
+\t{
+\t\tOFFSET 0 10 0
+\t\tCHANNELS 3 Xrotation Yrotation Zrotation
+\t\tJOINT Head {
+\t\t\tOFFSET 0 5 0
+\t\t\tCHANNELS 0
+\t\t\tEnd Site
+\t\t\t{
+\t\t\t\tOFFSET 0 2 0
+\t\t\t}
+\t\t}
+\t}
+\tJOINT Arm
+\t{
+\t\tOFFSET 3 0 0
+\t\tCHANNELS 4 Xposition Zrotation Xrotation Yrotation
+\t\tEnd Site
+\t\t{
+\t\t\tOFFSET 4 0 0
+\t\t}
+\t}
+}
+MOTION
+Frames: 2
+Frame Time: .0333333
+1 2 3 0 0 0 0 0 0 0 0 0 0 
+10 20 30 90 0 0 0 0 90 1 0 90 0
+"""
+
+
+def _write(tmp_path, text, name="clip.bvh", crlf=True):
+    p = tmp_path / name
+    p.write_bytes(text.replace("\n", "\r\n").encode() if crlf else text.encode())
+    return p
+
+
+def test_small_bvh_structure_and_hand_computed_fk(tmp_path):
+    m = load_bvh(_write(tmp_path, SMALL), unit_scale=0.1)
+    assert m.joint_names == ("Pelvis", "Spine", "Head", "Arm")
+    assert m.parents == (-1, 0, 1, 0)
+    assert m.rotation_orders == ("ZYX", "XYZ", "", "ZXY")
+    assert m.channels[2] == () and m.end_parents == (2, 3)
+    assert m.fps == 30.0 and m.num_frames == 2 and m.meta["units"] == "given by the caller"
+    np.testing.assert_allclose(m.offsets[1], [0, 1, 0], atol=1e-7)  # 10 units * 0.1 m
+
+    p = forward_kinematics(m, end_sites=True)  # (T, 4 + 2, 3): joints then End Sites
+    # Frame 0: no rotation; root at (1, 2, 3) * 0.1; the Arm's Xposition 0 adds nothing.
+    np.testing.assert_allclose(p[0], 0.1 * np.array([[1, 2, 3], [1, 12, 3], [1, 17, 3], [4, 2, 3], [1, 19, 3], [8, 2, 3]]),
+                               atol=1e-6)
+    # Frame 1 by hand: root at (10, 20, 30) with Rz(90), which maps x -> y and y -> -x.
+    #   Spine = root + Rz90 (0, 10, 0) = (0, 20, 30); Spine's channels X Y Z = (0, 0, 90): world Rz(180).
+    #   Head (no channels) = Spine + Rz180 (0, 5, 0) = (0, 15, 30); its End Site = Head + (0, -2, 0).
+    #   Arm: local translation = OFFSET + Xposition = (3 + 1, 0, 0) -> root + Rz90 (4, 0, 0) = (10, 24, 30);
+    #   its channels Z X Y = (0, 90, 0): world Rz90 Rx90, which keeps (4, 0, 0) on x then turns it to y.
+    expected = np.array([[10, 20, 30], [0, 20, 30], [0, 15, 30], [10, 24, 30], [0, 13, 30], [10, 28, 30]])
+    np.testing.assert_allclose(p[1], 0.1 * expected, atol=1e-5)
+
+
+def test_channel_order_gives_product_in_listed_order(tmp_path):
+    from jsoft.body.rotations import axis_rotation
+
+    m = load_bvh(_write(tmp_path, SMALL), unit_scale=1.0)
+    # Second frame, Spine channels "Xrotation Yrotation Zrotation" = (0, 0, 90): R = Rx Ry Rz.
+    ang = np.radians(np.array([10.0, 20.0, 30.0]))
+    text = SMALL.replace("10 20 30 90 0 0 0 0 90", "10 20 30 90 0 0 10 20 30")
+    m = load_bvh(_write(tmp_path, text, "b.bvh"), unit_scale=1.0)
+    ref = np.asarray(axis_rotation("X", ang[0]) @ axis_rotation("Y", ang[1]) @ axis_rotation("Z", ang[2]))
+    np.testing.assert_allclose(m.rotations[1, 1], ref, atol=1e-6)
+    # Root "Zrotation Yrotation Xrotation" = (90, 0, 0) -> Rz(90).
+    np.testing.assert_allclose(m.rotations[1, 0], np.asarray(axis_rotation("Z", np.pi / 2)), atol=1e-6)
+    g, _ = global_transforms(m)
+    np.testing.assert_allclose(g[1, 1], m.rotations[1, 0] @ m.rotations[1, 1], atol=1e-6)
+
+
+def test_lf_and_crlf_read_the_same(tmp_path):
+    a = load_bvh(_write(tmp_path, SMALL, "a.bvh", crlf=False), unit_scale=1.0)
+    b = load_bvh(_write(tmp_path, SMALL, "b.bvh", crlf=True), unit_scale=1.0)
+    np.testing.assert_array_equal(a.data, b.data)
+    np.testing.assert_array_equal(a.rotations, b.rotations)
+
+
+def test_up_z_turns_the_figure(tmp_path):
+    m = load_bvh(_write(tmp_path, SMALL), unit_scale=1.0, up="z")
+    p = forward_kinematics(m)
+    # Frame 0: Spine at (1, 12, 3) in a Z-up file -> (x, z, -y) = (1, 3, -12) in Y up.
+    np.testing.assert_allclose(p[0, 1], [1, 3, -12], atol=1e-5)
+    assert "z up" in m.meta["up"]
+
+
+def test_fps_snapping():
+    assert snap_fps(0.0083333) == 120.0
+    assert snap_fps(1 / 59.94) == pytest.approx(60000 / 1001)
+    assert snap_fps(0.0166833) == pytest.approx(60000 / 1001)
+    assert snap_fps(0.01) == 100.0
+    assert snap_fps(0.0123) == pytest.approx(1 / 0.0123)
+
+
+def test_unit_guess_from_skeleton_size(tmp_path):
+    cm = SMALL.replace("OFFSET 0 10 0", "OFFSET 0 100 0").replace("OFFSET 0 5 0", "OFFSET 0 50 0")
+    m = load_bvh(_write(tmp_path, cm, "cm.bvh"))
+    assert m.unit_scale == 0.01 and "centimetres" in m.meta["units"]
+
+
+@pytest.mark.parametrize(
+    "edit, needle",
+    [
+        (lambda s: s.replace("10 20 30 90 0 0 0 0 90 1 0 90 0\n", ""), "line 32: the file ends after 1 of 2 frames"),
+        (lambda s: s.replace("10 20 30 90 0 0 0 0 90 1 0 90 0", "10 20 30 90 0 0 0 0 90 1 0 90"), "line 33: frame 1 has 12 values"),
+        (lambda s: s.replace("1 2 3 0 0 0 0 0 0 0 0 0 0", "1 2 3 0 0 0 0 x 0 0 0 0 0"), "joint Spine"),
+        (lambda s: s.replace("\t\tOFFSET 3 0 0\n", ""), "joint Arm has no OFFSET"),
+        (lambda s: s.replace("CHANNELS 3 Xrotation Yrotation Zrotation", "CHANNELS 3 Xrotation Yrotation Wrotation"), "unknown channel 'Wrotation'"),
+        (lambda s: s.replace("Frames: 2", "Frames: two"), "not a whole number"),
+        (lambda s: s.split("MOTION")[0], "no MOTION"),
+        (lambda s: s.replace("\t\tOFFSET 0 10 0", "\t\tOFFSET 0 10"), "OFFSET of joint Spine"),
+        (lambda s: "", "empty"),
+        (lambda s: s.replace("HIERARCHY", "HIERARCHIE"), "line 1"),
+    ],
+)
+def test_malformed_files_raise_one_line_input_errors(tmp_path, edit, needle):
+    p = _write(tmp_path, edit(SMALL), crlf=False)
+    with pytest.raises(InputError) as err:
+        load_bvh(p, unit_scale=1.0)
+    msg = str(err.value)
+    assert needle in msg and "\n" not in msg and str(p) in msg
+
+
+def test_missing_file():
+    with pytest.raises(InputError, match="cannot read"):
+        load_bvh("/nonexistent/clip.bvh")
+
+
+@needs_shared
+def test_every_shared_clip_loads_fast_and_as_documented():
+    clips = sorted((SHARED / "mocap" / "cmu").glob("*.bvh"))
+    assert len(clips) == 28
+    t0 = time.perf_counter()
+    motions = [load_bvh(p) for p in clips]
+    elapsed = time.perf_counter() - t0
+    assert elapsed < 10.0, f"loading 28 clips took {elapsed:.1f} s"
+    frames = {m.name: m.num_frames for m in motions}
+    assert frames["01_01"] == 2752 and frames["09_10"] == 133 and frames["07_12"] == 264
+    for m in motions:
+        assert m.num_joints == 31 and len(m.end_parents) == 7 and m.data.shape[1] == 96
+        assert m.fps == 120.0 and m.unit_scale == pytest.approx(CMU_UNIT) and "CMU" in m.meta["units"]
+        assert set(m.rotation_orders) == {"ZYX"}
+    # Standing root height of subject 01 is about 17 CMU units = 0.96 m; hip-to-ankle T-pose leg 0.928 m.
+    m = motions[0]
+    p = forward_kinematics(m.select_frames(slice(0, 1)))[0]
+    leg = p[0, 1] - p[m.joint_index("LeftFoot"), 1]
+    assert leg == pytest.approx(0.928, abs=0.005)
+    assert 0.8 < m.root_positions[1, 1] < 1.1
