@@ -110,9 +110,11 @@ def repo_root() -> Path:
 
 
 def mocap_folder(value: str | None = None) -> Path:
-    """Folder of BVH clips: the config's value, $JSOFT_MOCAP, or the shared CMU set beside the checkout."""
+    """Folder of BVH clips: the config's value, $JSOFT_MOCAP, or the CMU clips shipped in jsoft/motion/clips."""
     candidates = [value] if value else []
-    candidates += [os.environ.get("JSOFT_MOCAP"), repo_root() / "jsoft" / "motion" / "clips",
+    import jsoft.motion
+
+    candidates += [os.environ.get("JSOFT_MOCAP"), Path(jsoft.motion.__file__).parent / "clips",
                    repo_root().parent / "shared" / "mocap" / "cmu"]
     for c in candidates:
         if c and Path(c).is_dir() and any(Path(c).glob("*.bvh*")):

@@ -422,8 +422,12 @@ def load_bvh(path: str | os.PathLike, unit_scale: float | None = None, up: str =
     try:
         with open(path, "rb") as f:
             raw = f.read()
-    except OSError as err:
-        raise InputError(path, f"cannot read ({err.strerror or err})") from None
+        if raw[:2] == b"\x1f\x8b":  # gzip (the clips shipped with the package are .bvh.gz)
+            import gzip
+
+            raw = gzip.decompress(raw)
+    except (OSError, EOFError) as err:
+        raise InputError(path, f"cannot read ({getattr(err, 'strerror', None) or err})") from None
     try:
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError:
