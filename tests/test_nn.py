@@ -118,13 +118,13 @@ def test_gru_grads_finite_and_match_finite_differences(gru, xs):
 
 def test_dense_matches_numpy_and_half_precision_weights():
     rng = np.random.default_rng(4)
-    p = nn.init_dense(jax.random.key(4), 5, 3)
-    p["b"] = jnp.arange(3.0)
-    x = rng.standard_normal((2, 4, 5)).astype(np.float32)
+    p = nn.init_dense(jax.random.key(4), D, 3 * H)  # the GRU kernel's shape: no new random compile
+    p["b"] = jnp.arange(3.0 * H)
+    x = rng.standard_normal((2, 4, D)).astype(np.float32)
     y = nn.apply_dense(p, x)
-    np.testing.assert_allclose(y, x @ np.asarray(p["w"]) + np.arange(3.0), atol=1e-6)
-    assert float(jnp.abs(p["w"]).max()) <= (6 / 8) ** 0.5  # Glorot-uniform bound
-    assert not np.any(nn.init_dense(jax.random.key(4), 5, 3, zero=True)["w"])
+    np.testing.assert_allclose(y, x @ np.asarray(p["w"]) + np.arange(3.0 * H), atol=1e-5)
+    assert float(jnp.abs(p["w"]).max()) <= (6 / (D + 3 * H)) ** 0.5  # Glorot-uniform bound
+    assert not np.any(nn.init_dense(jax.random.key(4), D, 3 * H, zero=True)["w"])
     for dtype, tol in ((jnp.bfloat16, 3e-2), (jnp.float16, 3e-3)):
         yh = jax.jit(nn.apply_dense)({**p, "w": p["w"].astype(dtype)}, x)
         assert yh.dtype == jnp.float32
@@ -132,7 +132,7 @@ def test_dense_matches_numpy_and_half_precision_weights():
 
 
 def test_residual_units_zero_init_are_identity_and_match_formula():
-    width, hidden = 6, 9
+    width, hidden = D, 3 * H  # the GRU's (D, 3H) kernel shape: its random init is already compiled
     cfg = nn.ResidualConfig(activation="elu", dropout=0.5)
 
     stack = nn.init_residual_stack(jax.random.key(7), 3, width, hidden)

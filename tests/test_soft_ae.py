@@ -138,6 +138,10 @@ def test_loss_terms_match_hand_computation(untrained):
     np.testing.assert_allclose(soft_ae._face_normals(tri, np.array([[0, 1, 2]])), [[0, 0, 1]], atol=1e-7)
     np.testing.assert_allclose(soft_ae._face_normals(tri, np.array([[0, 2, 1]])), [[0, 0, -1]], atol=1e-7)
     n = len(TEST)  # the batch shape of the other tests: no extra compile
+    # a zero-area face: zero normal and a finite gradient (a NaN here would stop training)
+    line = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0]], np.float32)
+    g = jax.jit(jax.grad(lambda v: jnp.sum(soft_ae._face_normals(v, np.array([[0, 1, 2]])))))(line)
+    assert np.all(np.isfinite(g)) and not np.any(soft_ae._face_normals(line, np.array([[0, 1, 2]])))
     batch = {"delta": TRAIN[:n], "rest": REST_TRAIN[:n]}
     rec = np.asarray(reconstruct(untrained, batch["delta"]))
     surf = np.mean(np.linalg.norm(rec - TRAIN[:n], axis=-1))
@@ -148,7 +152,7 @@ def test_loss_terms_match_hand_computation(untrained):
     np.testing.assert_allclose(aux["norm"], norm, rtol=1e-3, atol=1e-7)
     np.testing.assert_allclose(total, surf + CFG.lambda_norm * norm, rtol=1e-4)
     # a perfect reconstruction has zero loss and a finite (zero) gradient of the Euclidean error
-    g = jax.grad(lambda d: soft_ae.surface_error(d, batch["delta"]))(jnp.asarray(batch["delta"]))
+    g = jax.jit(jax.grad(soft_ae.surface_error))(batch["delta"], batch["delta"])
     assert np.all(np.isfinite(g)) and not np.any(g)
 
 

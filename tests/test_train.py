@@ -197,7 +197,7 @@ def test_validation_schedule_and_callable_data():
         return _batches_with_nan(0, key)  # epoch 0 has no NaN
 
     _, hist = train.fit(loss_fn, _init(), batches, CFG._replace(validate_every=6), validate=validate,
-                        steps_per_epoch=4, progress=False)
+                        steps_per_epoch=4, progress=True)  # the bar is drawn (to captured stderr)
     assert [v["step"] for v in hist["val"]] == [6, 12, 18, 20] and len(seen) == 4
     assert hist["val"][-1]["val_loss"] < hist["val"][0]["val_loss"]
 

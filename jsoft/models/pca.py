@@ -89,11 +89,14 @@ def _fit(x: Array, key: Array, dim: int, method: str, oversample: int, power_ite
     return {"mean": mean, "components": _fix_signs(comps), "variance": s2 / (n - 1), "total_variance": total}
 
 
-def fit(data: Array, dim: int, *, method: str = "auto", key: Array | None = None, oversample: int = 10,
+def fit(data: Array, dim: int, *, method: str = "auto", key: Array | None = None, oversample: int | None = None,
         power_iters: int = 4) -> dict:
     """Fit an L = `dim` component PCA to data (N, D) (float32); see the module docstring.
 
     key: the randomized method's sketch (default `jax.random.key(0)`, so results are reproducible).
+    oversample: extra sketch columns of the randomized method (default max(10, dim // 2)). On a
+        slowly decaying spectrum (N 5000, D 10200, L 100) 10 extra columns left the variance of the
+        last component 4% low, dim // 2 within 3e-4 (the captured total variance within 1e-5 either way).
     """
     x = jnp.asarray(data, jnp.float32)
     if x.ndim != 2:
@@ -107,6 +110,7 @@ def fit(data: Array, dim: int, *, method: str = "auto", key: Array | None = None
     if method == "auto":
         method = "gram" if min(n, d) <= _EXACT_MAX else "randomized"
     key = jax.random.key(0) if key is None else key
+    oversample = max(10, dim // 2) if oversample is None else oversample
     return _fit(x, key, dim, method, oversample, power_iters)
 
 

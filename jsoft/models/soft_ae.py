@@ -13,11 +13,12 @@ are initialised with a P-component PCA of the training offsets, P = `pca_dim` >=
               Delta_rec = (y * scale) @ W_pca_out + b_out + mean   W_pca_out (P, D) <- components
 
 so the UNTRAINED autoencoder is exactly the L-component PCA reconstruction (the whitening `scale`
-cancels), and training can only improve on it. P > L matters: a decoder whose last layer reads an
+cancels) and training starts from the linear optimum. P > L matters: a decoder whose last layer reads an
 L-wide vector can only output an L-dimensional affine subspace, which PCA already fits optimally
 in the squared error; the P - L extra PCA directions are where the decoder's nonlinear
 corrections live. The normalisation statistics `norm` = {mean (D,), scale (P,) = the PCA
-standard deviations} are part of the params, fixed (no gradient flows into them).
+standard deviations} are part of the params, fixed (no gradient flows into them; train with
+weight_decay = 0 or they would decay).
 
 Inference cost is dominated by W_pca_out (P x 3V), a single dense matmul; `for_inference(params,
 jnp.bfloat16)` stores it in half precision (float32 accumulation).
@@ -47,7 +48,7 @@ class SoftAEConfig(NamedTuple):
     units: int = 2  # residual units in the encoder, and again in the decoder
     dropout: float = 0.1  # on the residual units' hidden layers, training only
     lambda_norm: float = 1000.0
-    train_pca: bool = True  # False freezes the PCA layers (Fulton et al. fine-tune them)
+    train_pca: bool = True  # False freezes the PCA layers (the paper only says it initialises them)
 
     @property
     def width(self) -> int:
@@ -182,15 +183,19 @@ def for_inference(params: dict, dtype=jnp.bfloat16) -> dict:
 def _face_normals(vertices: Array, faces: Array) -> Array:
     """Unit face normals: vertices (..., V, 3), faces (F, 3) int -> (..., F, 3).
 
-    Private stand-in for `jsoft.body.geometry.face_normals` (to be deduplicated once it exists).
-    The norm is floored so degenerate faces give a finite (zero-ish) normal and finite gradients.
+    Private stand-in for `jsoft.body.geometry.face_normals` (to be deduplicated): a zero-area face
+    gets a zero normal and a zero (not NaN) gradient. Dividing by max(|n|, eps) or
+    rsqrt(max(|n|^2, eps)) is not enough: the chain rule multiplies the floor's zero derivative by
+    the huge derivative of the root (inf in float32), which gives NaN; both `where`s are needed.
     """
     vertices, faces = jnp.asarray(vertices), jnp.asarray(faces)
     v0 = vertices[..., faces[:, 0], :]
     v1 = vertices[..., faces[:, 1], :]
     v2 = vertices[..., faces[:, 2], :]
     n = jnp.cross(v1 - v0, v2 - v0)
-    return n * jax.lax.rsqrt(jnp.maximum(jnp.sum(n * n, axis=-1, keepdims=True), 1e-30))
+    sq = jnp.sum(n * n, axis=-1, keepdims=True)
+    ok = sq > 1e-24  # |n| = 2 x area: only faces below ~1e-12 m^2 count as degenerate
+    return n * jnp.where(ok, jax.lax.rsqrt(jnp.where(ok, sq, 1.0)), 0.0)
 
 
 def _safe_norm(x: Array, axis: int = -1) -> Array:
