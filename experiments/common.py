@@ -38,14 +38,10 @@ def setup(args: argparse.Namespace, stage: str) -> tuple[dict, Path]:
 
 
 def write_text(path: Path, text: str) -> None:
-    """Atomic text write: a temp file in the same folder renamed over the target."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    """Atomic text write (temp file in the same folder, fsync, rename): see `jsoft.files`."""
+    from jsoft.files import write_text as _write
+
+    _write(path, text)
 
 
 def read_metrics(run: Path) -> dict:
@@ -53,9 +49,12 @@ def read_metrics(run: Path) -> dict:
     if not path.exists():
         return {}
     try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise InputError(path, f"not valid JSON ({err})") from None
+        metrics = json.loads(path.read_bytes().decode("utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as err:
+        raise InputError(path, f"not valid JSON ({err})", "the metrics.json the stages write; delete it to start over") from None
+    if not isinstance(metrics, dict):
+        raise InputError(path, f"holds a {type(metrics).__name__}", "a JSON object with one key per stage")
+    return metrics
 
 
 def update_metrics(run: Path, stage: str, values: dict) -> dict:

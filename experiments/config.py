@@ -9,12 +9,13 @@ from __future__ import annotations
 
 import copy
 import importlib
+import math
 import os
 from pathlib import Path
 
 import yaml
 
-from jsoft.errors import ConfigError
+from jsoft.errors import ConfigError, describe
 
 COMMON = {
     "name": None,  # run name; default: the config file's stem
@@ -41,8 +42,12 @@ def stage_defaults() -> dict:
 
 
 def _type_ok(default, value) -> bool:
-    if default is None or value is None:
-        return True
+    # A key whose default is None ("not set", e.g. an optional folder) takes any plain value; a key with
+    # a real default must keep its type: `latent: null` would otherwise reach the stages as None.
+    if default is None:
+        return not isinstance(value, dict)
+    if value is None:
+        return False
     if isinstance(default, bool):
         return isinstance(value, bool)
     if isinstance(default, float):
@@ -68,7 +73,11 @@ def _merge(defaults: dict, given: dict, path: str, where: str) -> dict:
             out[key] = _merge(default, value, full + ".", where)
             continue
         if not _type_ok(default, value):
-            raise ConfigError(where, f"'{full}' = {value!r} is a {type(value).__name__}", f"a {type(default).__name__} like {default!r}")
+            shown = repr(value) if len(repr(value)) <= 60 else repr(value)[:57] + "..."
+            raise ConfigError(where, f"'{full}' = {shown} is a {type(value).__name__}",
+                              f"a {type(default).__name__} like {default!r}" if default is not None else "a plain value")
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ConfigError(where, f"'{full}' = {value!r}", "a finite number")
         out[key] = float(value) if isinstance(default, float) and value is not None else value
     return out
 
@@ -82,10 +91,17 @@ def load_config(path: str | os.PathLike | None, overrides: dict | None = None) -
         if not os.path.exists(path):
             raise ConfigError(path, "no such config file", "a YAML file, e.g. experiments/configs/default.yaml")
         try:
-            with open(path) as f:
-                given = yaml.safe_load(f) or {}
-        except yaml.YAMLError as err:
-            raise ConfigError(path, f"not valid YAML ({str(err).splitlines()[0]})") from None
+            with open(path, "rb") as f:
+                text = f.read().decode("utf-8")
+            given = yaml.safe_load(text)
+            given = {} if given is None else given
+        except UnicodeDecodeError as err:
+            raise ConfigError(path, f"not UTF-8 text (byte {err.start})", "a YAML text file") from None
+        except (yaml.YAMLError, RecursionError) as err:
+            first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            raise ConfigError(path, f"not valid YAML ({first})") from None
+        except OSError as err:
+            raise ConfigError(path, f"cannot read ({err.strerror or err})") from None
         if not isinstance(given, dict):
             raise ConfigError(path, f"the top level is a {type(given).__name__}", "a mapping of sections")
     cfg = _merge(defaults, given, "", where)
@@ -98,6 +114,16 @@ def load_config(path: str | os.PathLike | None, overrides: dict | None = None) -
 
 
 def _check_values(cfg: dict, where: str) -> None:
+    name = cfg["name"]
+    if not isinstance(name, str) or not name.strip() or os.sep in name or name in (".", ".."):
+        raise ConfigError(where, f"'name' = {name!r}", "a run name: text without '/', used as runs/<name>")
+    if not isinstance(cfg["body"], str) or not cfg["body"]:
+        raise ConfigError(where, f"'body' = {cfg['body']!r}", "'default' or the path of a body model file")
+    if cfg["body"] != "default" and not os.path.isfile(cfg["body"]):
+        # Named now rather than when the first stage that needs the body gets there.
+        raise ConfigError(where, f"'body' = {cfg['body']!r}: no such file", "'default' or an SMPL .pkl/.npz or jsoft body .npz")
+    if not 0 <= cfg["seed"] < 2**63:
+        raise ConfigError(where, f"'seed' = {cfg['seed']}", "an integer in [0, 2**63)")
     if cfg["devices"] < 1:
         raise ConfigError(where, f"'devices' = {cfg['devices']}", "at least 1")
     for stage in STAGES:
@@ -107,7 +133,10 @@ def _check_values(cfg: dict, where: str) -> None:
             continue
         check = getattr(module, "check_config", None)
         if check is not None:
-            problem = check(cfg)
+            try:
+                problem = check(cfg)
+            except (TypeError, ValueError, KeyError) as err:  # a value the stage's check did not foresee
+                problem = f"the '{stage}' settings do not check out ({describe(err)})"
             if problem:
                 raise ConfigError(where, problem)
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
 
 # Pipeline order; `all` runs the stages of PIPELINE that exist, in this order.
@@ -37,15 +38,26 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
+def install_signal_handlers() -> None:
+    """SIGTERM (what `kill`, batch schedulers and container stops send) is handled like Ctrl-C: the
+    training loop writes an "interrupted" checkpoint and the stage can be resumed by rerunning it.
+    SIGKILL cannot be caught; atomic writes and periodic checkpoints cover that case."""
+    signal.signal(signal.SIGTERM, _interrupt)
+
+
 def main(argv: list[str] | None = None) -> int:
-    from jsoft.errors import JsoftError
+    from jsoft.errors import JsoftError, one_line
 
     args = build_parser().parse_args(argv)
     module = importlib.import_module(f"experiments.stages.{args.stage}")
     try:
         return int(module.run(args) or 0)
     except JsoftError as err:
-        print(f"error: {err}", file=sys.stderr)
+        print(f"error: {one_line(str(err), 2000)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted: rerun the same command to resume", file=sys.stderr)
@@ -53,4 +65,5 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    install_signal_handlers()  # only as a program: a library caller keeps its own handlers
     sys.exit(main())

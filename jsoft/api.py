@@ -96,4 +96,15 @@ def load(path):
         for key in ("regressor", "soft_ae"):
             if key not in params:
                 raise InputError(path, f"model file has no '{key}' params", "a model.msgpack written by `regress`")
+    _check_finite_params(params, path)
     return jax.tree_util.tree_map(jnp.asarray, params), meta
+
+
+def _check_finite_params(params, path) -> None:
+    """Training stops at the first non-finite step and never saves it, so a NaN in a saved model means
+    the file came from elsewhere or was edited: say so at load time, not as NaN offsets much later."""
+    for key_path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
+        a = np.asarray(leaf)
+        if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+            raise InputError(path, f"parameter {jax.tree_util.keystr(key_path)} holds non-finite values",
+                             "finite parameters (a model saved by a finished training run)")

@@ -22,7 +22,19 @@ class InputError(JsoftError, ValueError):
         msg = problem if self.path is None else f"{self.path}: {problem}"
         if expected:
             msg += f" (expected {expected})"
-        super().__init__(msg)
+        super().__init__(one_line(msg))
+
+
+def one_line(text: str, limit: int = 500) -> str:
+    """`text` on one line and at most `limit` characters: the CLI prints errors as a single line, and a
+    message quoting a damaged file (a token, a library's multi-line error) must not break that."""
+    text = " ".join(str(text).split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def describe(err: BaseException, limit: int = 160) -> str:
+    """'TypeName: message' of a library exception, short, for the parenthesis of an InputError."""
+    return one_line(f"{type(err).__name__}: {err}", limit)
 
 
 class ConfigError(InputError):

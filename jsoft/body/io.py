@@ -14,12 +14,12 @@ import io as _io
 import json
 import os
 import pickle
-import zipfile
 
 import numpy as np
 
 from jsoft.body.model import Body, make_meta, to_numpy
-from jsoft.errors import InputError
+from jsoft.errors import InputError, describe
+from jsoft.files import read_bytes, read_npz, save_npz
 
 FORMAT = "jsoft-body-1"
 SMPL_JOINT_NAMES = (
@@ -28,6 +28,9 @@ SMPL_JOINT_NAMES = (
     "left_shoulder", "right_shoulder", "left_elbow", "right_elbow", "left_wrist", "right_wrist",
     "left_hand", "right_hand",
 )
+# Largest dense joint regressor we build from a sparse one (SMPL-X: 55 x 10475 = 0.6 M entries). A damaged
+# shape field must give an error, not a many-gigabyte allocation.
+_MAX_DENSE = 50_000_000
 # Old key names accepted by the official SMPL loader.
 _ALIASES = {"default_v": "v_template", "template_v": "v_template", "joint_regressor": "J_regressor",
             "blendshapes": "posedirs", "joints": "J"}
@@ -44,12 +47,17 @@ class _ChumpyStandIn:
         self.state = state
 
     def array(self):
-        state = self.state if isinstance(self.state, dict) else {}
-        for key in ("x", "a", "r"):
-            if key in state and not isinstance(state[key], _ChumpyStandIn):
+        # A loop, not recursion: a damaged pickle can make an object wrap itself.
+        obj = self
+        for _ in range(32):
+            state = getattr(obj, "state", None)
+            state = state if isinstance(state, dict) else {}
+            key = next((k for k in ("x", "a", "r") if k in state), None)
+            if key is None:
+                break
+            if not isinstance(state[key], _ChumpyStandIn):
                 return np.asarray(state[key])
-            if key in state and isinstance(state[key], _ChumpyStandIn):
-                return state[key].array()
+            obj = state[key]
         raise ValueError("a chumpy object without an 'x' array")
 
 
@@ -65,13 +73,19 @@ class _SparseStandIn:
     def array(self, name):
         st = self.state
         shape = tuple(int(s) for s in st.get("_shape", st.get("shape", ())))
-        if len(shape) != 2:
-            raise ValueError(f"sparse {name} has no 2-D shape")
+        if len(shape) != 2 or min(shape) < 0 or shape[0] * shape[1] > _MAX_DENSE:
+            raise ValueError(f"sparse {name} has shape {shape}, not a 2-D matrix of a body model's size")
         data = np.asarray(st["data"], np.float64)
         if "indptr" in st:
-            indices, indptr = np.asarray(st["indices"]), np.asarray(st["indptr"])
-            out = np.zeros(shape)
+            indices, indptr = np.asarray(st["indices"]).astype(np.int64), np.asarray(st["indptr"]).astype(np.int64)
             csr = self._kind == "csr"
+            major, minor = (shape[0], shape[1]) if csr else (shape[1], shape[0])
+            # Negative indices would wrap around silently in numpy: check the whole layout first.
+            if (indptr.shape != (major + 1,) or indptr[0] != 0 or np.any(np.diff(indptr) < 0)
+                    or indptr[-1] != len(data) or indices.shape != data.shape
+                    or (len(indices) and (indices.min() < 0 or indices.max() >= minor))):
+                raise ValueError(f"sparse {name} has inconsistent data/indices/indptr for shape {shape}")
+            out = np.zeros(shape)
             for k in range(len(indptr) - 1):
                 lo, hi = int(indptr[k]), int(indptr[k + 1])
                 if csr:
@@ -80,8 +94,12 @@ class _SparseStandIn:
                     out[indices[lo:hi], k] = data[lo:hi]
             return out
         if "row" in st and "col" in st:
+            row, col = np.asarray(st["row"]).astype(np.int64), np.asarray(st["col"]).astype(np.int64)
+            if (row.shape != data.shape or col.shape != data.shape
+                    or (len(row) and (row.min() < 0 or row.max() >= shape[0] or col.min() < 0 or col.max() >= shape[1]))):
+                raise ValueError(f"sparse {name} has row/col indices outside its shape {shape}")
             out = np.zeros(shape)
-            np.add.at(out, (np.asarray(st["row"]), np.asarray(st["col"])), data)
+            np.add.at(out, (row, col), data)
             return out
         raise ValueError(f"sparse {name} has an unknown layout")
 
@@ -149,7 +167,8 @@ def _array(path, d, key, ndim=None, dtype=np.float32):
     try:
         a = np.asarray(d[key])
         if dtype is not None:
-            a = a.astype(dtype)
+            with np.errstate(over="ignore", invalid="ignore"):  # overflow becomes inf, refused just below
+                a = a.astype(dtype)
     except (TypeError, ValueError) as err:
         raise InputError(path, f"key '{key}' is not a numeric array ({err})") from None
     if ndim is not None and a.ndim != ndim:
@@ -244,36 +263,43 @@ def _from_smpl_dict(d: dict, path, source: str) -> Body:
     return validate(body, path)
 
 
-def _load_pickle(path) -> Body:
-    with open(path, "rb") as f:
-        raw = f.read()
+def _converted(fn, d: dict, path, *args) -> Body:
+    """fn(d, path, *args), with any numpy/conversion failure on damaged values as one InputError.
+
+    The readers check what they can by name first; what is left (an object array where numbers
+    belong, an int overflow, a broken sparse layout) surfaces as a library exception somewhere
+    inside the conversion, and is a property of the file, not a bug.
+    """
     try:
-        d = _SmplUnpickler(_io.BytesIO(raw), encoding="latin1").load()
-    except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError, IndexError, KeyError,
-            MemoryError, OverflowError, UnicodeDecodeError, ImportError) as err:
-        raise InputError(path, f"not a readable SMPL pickle ({type(err).__name__}: {err})") from None
-    if not isinstance(d, dict):
-        raise InputError(path, f"the pickle holds a {type(d).__name__}", "a dict of SMPL model arrays")
-    try:
-        return _from_smpl_dict(d, path, "smpl-pkl")
+        return fn(d, path, *args)
     except InputError:
         raise
-    except (ValueError, TypeError, KeyError, IndexError, AttributeError) as err:
-        raise InputError(path, f"malformed SMPL model ({type(err).__name__}: {err})") from None
+    except (ValueError, TypeError, KeyError, IndexError, AttributeError, OverflowError, MemoryError) as err:
+        raise InputError(path, f"malformed body model ({describe(err)})") from None
+
+
+def _load_pickle(path) -> Body:
+    raw = read_bytes(path, "an SMPL .pkl")
+    try:
+        d = _SmplUnpickler(_io.BytesIO(raw), encoding="latin1").load()
+    except MemoryError:
+        raise InputError(path, "not a readable SMPL pickle (it asks for more memory than there is)") from None
+    except Exception as err:  # noqa: BLE001 - the restricted unpickler builds only numpy/builtin objects,
+        # so whatever fails while decoding (opcode, numpy state, codec, recursion) is a damaged file.
+        raise InputError(path, f"not a readable SMPL pickle ({describe(err)})") from None
+    if not isinstance(d, dict):
+        raise InputError(path, f"the pickle holds a {type(d).__name__}", "a dict of SMPL model arrays")
+    return _converted(_from_smpl_dict, d, path, "smpl-pkl")
 
 
 def _load_npz(path) -> Body:
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            d = {k: z[k] for k in z.files}
-    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as err:
-        raise InputError(path, f"not a readable .npz archive ({type(err).__name__}: {err})") from None
+    d = read_npz(path, "an SMPL .npz or a jsoft body .npz")
     if "format" in d:
         fmt = str(d["format"])
-        _check(path, fmt == FORMAT, f"unknown body format '{fmt}'", FORMAT)
-        return _from_jsoft_dict(d, path)
+        _check(path, fmt == FORMAT, f"unknown body format '{fmt[:40]}'", FORMAT)
+        return _converted(_from_jsoft_dict, d, path)
     if "v_template" in d:
-        return _from_smpl_dict(d, path, "smpl-npz")
+        return _converted(_from_smpl_dict, d, path, "smpl-npz")
     raise InputError(path, "unknown body file layout (no 'format' and no 'v_template' key)",
                      "a jsoft body .npz or an SMPL .npz")
 
@@ -285,8 +311,9 @@ def _from_jsoft_dict(d: dict, path) -> Body:
     names = tuple(str(n) for n in d.get("joint_names", [f"joint_{j}" for j in range(len(parents))]))
     try:
         info = json.loads(str(d.get("meta_json", "{}")))
-    except json.JSONDecodeError as err:
-        raise InputError(path, f"meta_json is not valid JSON ({err})") from None
+    except (json.JSONDecodeError, RecursionError) as err:
+        raise InputError(path, f"meta_json is not valid JSON ({describe(err)})") from None
+    _check(path, isinstance(info, dict), f"meta_json holds a {type(info).__name__}", "a JSON object")
     optional = {}
     for key, dtype in (("mirror_vertices", np.int32), ("mirror_joints", np.int32), ("tpose", np.float32)):
         optional[key] = _array(path, d, key, None, dtype) if key in d else None
@@ -298,12 +325,7 @@ def _from_jsoft_dict(d: dict, path) -> Body:
 def load(path) -> Body:
     """Read a body model: SMPL .pkl, SMPL .npz (smplx / human_body_prior layout) or a jsoft body .npz."""
     path = os.fspath(path)
-    if not os.path.exists(path):
-        raise InputError(path, "no such file", "a body model (.pkl or .npz)")
-    if os.path.isdir(path):
-        raise InputError(path, "is a folder", "a body model file (.pkl or .npz)")
-    with open(path, "rb") as f:
-        head = f.read(4)
+    head = read_bytes(path, "a body model file (.pkl or .npz)", limit=4)
     if head[:2] == b"PK":
         return _load_npz(path)
     if head[:1] == b"\x80" or path.lower().endswith(".pkl"):
@@ -334,14 +356,4 @@ def save(body: Body, path) -> None:
             out[key] = getattr(body, key).astype(np.int32)
     if body.tpose is not None:
         out["tpose"] = body.tpose.astype(np.float32)
-    path = os.fspath(path)
-    tmp = f"{path}.tmp-{os.getpid()}"
-    try:
-        with open(tmp, "wb") as f:
-            np.savez_compressed(f, **out)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    save_npz(path, out)

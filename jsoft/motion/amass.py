@@ -22,12 +22,12 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import zipfile
 from pathlib import Path
 
 import numpy as np
 
 from jsoft.errors import InputError
+from jsoft.files import read_npz
 
 # Rough pelvis position J0 (m) of SMPL's mean shapes in SMPL's own frame; only used when the caller
 # gives neither a body nor a pelvis. Rounded, approximate: pass the real one for exact results.
@@ -70,6 +70,14 @@ def _scalar(path, data, key):
     if value.shape not in ((), (1,)):
         raise InputError(path, f"{key} has shape {value.shape}", "a scalar")
     return value.reshape(()).item()
+
+
+def _numbers(path, data, key, expected: str) -> np.ndarray:
+    """data[key] as float64, or InputError when it holds text or other non-numbers."""
+    value = np.asarray(data[key])
+    if value.dtype.kind not in "biuf":
+        raise InputError(path, f"'{key}' holds {value.dtype} values", expected)
+    return value.astype(np.float64)
 
 
 def _gender(path, data) -> str:
@@ -145,24 +153,24 @@ def load_amass(path: str | os.PathLike, body=None, pelvis=None, hands: str = "in
     z_up: False for a file already in Y up (nothing is turned).
     """
     path = os.fspath(path)
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            data = {k: f[k] for k in f.files}
-    except FileNotFoundError:
-        raise InputError(path, "no such file") from None
-    except (OSError, ValueError, zipfile.BadZipFile) as err:
-        raise InputError(path, f"not a readable .npz ({err})") from None
+    data = read_npz(path, "an AMASS sequence .npz")
     for key in ("poses", "trans"):
         if key not in data:
             extra = " (this looks like a subject's shape.npz, not a sequence)" if "betas" in data else ""
             raise InputError(path, f"no '{key}' array{extra}", "an AMASS sequence with poses and trans")
-    theta = to_smpl24(data["poses"], hands, path)
-    trans = np.asarray(data["trans"], np.float64)
+    theta = to_smpl24(_numbers(path, data, "poses", "a numeric (T, 156) array"), hands, path)
+    if len(theta) == 0:
+        raise InputError(path, "the sequence has no frames", "poses of shape (T, 156) with T >= 1")
+    trans = _numbers(path, data, "trans", "a numeric (T, 3) array")
     if trans.shape != (len(theta), 3):
         raise InputError(path, f"trans has shape {trans.shape}", f"({len(theta)}, 3) to match poses")
-    if not (np.all(np.isfinite(theta)) and np.all(np.isfinite(trans))):
-        raise InputError(path, "non-finite values in poses or trans")
-    betas = np.asarray(data.get("betas", np.zeros(num_betas)), np.float64).reshape(-1)[:num_betas]
+    # float32 is what leaves the reader: values that only fit float64 are as bad as NaN.
+    if not (np.all(np.isfinite(theta.astype(np.float32))) and np.all(np.isfinite(trans.astype(np.float32)))):
+        raise InputError(path, "non-finite values in poses or trans", "finite numbers")
+    betas = _numbers(path, data, "betas", "numeric shape coefficients") if "betas" in data else np.zeros(num_betas)
+    betas = betas.reshape(-1)[:num_betas]
+    if not np.all(np.isfinite(betas.astype(np.float32))):
+        raise InputError(path, "non-finite values in betas", "finite numbers")
     fps, fps_key = _fps(path, data)
     gender = _gender(path, data)
     meta = {"source": path, "fps_key": fps_key, "hands": hands, "pose_columns": int(data["poses"].shape[1]),

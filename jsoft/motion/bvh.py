@@ -27,7 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from jsoft.errors import InputError
+from jsoft.errors import InputError, describe
+from jsoft.files import read_bytes
 from jsoft.motion._batch import framewise
 
 # One CMU ASF length unit in metres: (1 / 0.45) inch (CMU mocap FAQ).
@@ -333,9 +334,9 @@ def _parse_data(path: str, lines: list[str], first: int, frames: int, num_channe
                 try:
                     float(tok)
                 except ValueError:
-                    raise InputError(path, f"line {numbered[k][0]}: {tok!r} is not a number "
+                    raise InputError(path, f"line {numbered[k][0]}: {tok[:40]!r} is not a number "
                                      f"(channel {c}, joint {_joint_of_channel(joints, c)})") from None
-        raise
+        raise InputError(path, "the frame data does not parse as numbers", "one number per channel") from None
     if not np.all(np.isfinite(data)):
         k, c = (int(x[0]) for x in np.nonzero(~np.isfinite(data)))
         raise InputError(path, f"line {numbered[k][0]}: non-finite value in channel {c} "
@@ -419,15 +420,15 @@ def load_bvh(path: str | os.PathLike, unit_scale: float | None = None, up: str =
     Raises InputError (one line, with the line number) for any malformed or truncated file.
     """
     path = os.fspath(path)
-    try:
-        with open(path, "rb") as f:
-            raw = f.read()
-        if raw[:2] == b"\x1f\x8b":  # gzip (the clips shipped with the package are .bvh.gz)
-            import gzip
+    raw = read_bytes(path, "a BVH file")
+    if raw[:2] == b"\x1f\x8b":  # gzip (the clips shipped with the package are .bvh.gz)
+        import gzip
+        import zlib
 
+        try:
             raw = gzip.decompress(raw)
-    except (OSError, EOFError) as err:
-        raise InputError(path, f"cannot read ({getattr(err, 'strerror', None) or err})") from None
+        except (OSError, EOFError, zlib.error) as err:  # BadGzipFile is an OSError; a cut file an EOFError
+            raise InputError(path, f"damaged gzip data ({describe(err)})", "a complete .bvh.gz") from None
     try:
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError:
@@ -485,6 +486,7 @@ def load_bvh(path: str | os.PathLike, unit_scale: float | None = None, up: str =
     else:
         raise InputError(path, f"up axis {up!r}", "'y' or 'z'")
 
+    _check_finite(path, scale, offsets_raw, rot, trans)
     fps = snap_fps(frame_time)
     meta = {
         "units": how, "unit_scale": scale, "up": up_note, "fps": fps, "frame_time": frame_time,
@@ -498,6 +500,16 @@ def load_bvh(path: str | os.PathLike, unit_scale: float | None = None, up: str =
         end_offsets=(np.array([o for _, o in ends], np.float64).reshape(-1, 3) * scale).astype(np.float32),
         fps=fps, frame_time=frame_time, unit_scale=scale, up="+y", meta=meta,
     )
+
+
+def _check_finite(path: str, scale: float, offsets_raw: np.ndarray, rot: np.ndarray, trans: np.ndarray) -> None:
+    """The file's numbers are finite (checked while parsing), but huge ones can still overflow float32
+    in metres or in the Euler angles: refuse the clip instead of returning inf/NaN joints."""
+    for what, a in (("OFFSET", offsets_raw * scale), ("rotation", rot), ("position", trans)):
+        a = np.asarray(a)
+        if not np.all(np.isfinite(a)) or not np.all(np.isfinite(a.astype(np.float32))):
+            raise InputError(path, f"{what} values overflow (a number too large for float32 after conversion)",
+                             "angles in degrees and lengths of a human-sized skeleton")
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -1,0 +1,199 @@
+"""ae: train the PCA-initialised soft-tissue autoencoder and compare it with PCA (Table 1)."""
+from __future__ import annotations
+
+import argparse
+from functools import partial
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+DEFAULTS = {
+    "ae": {
+        "latent": 50,  # the latent size the rest of the pipeline uses
+        "sizes": [25, 50, 100],  # sizes compared with PCA (Table 1); the run's own size is always trained
+        "hidden": 256,
+        "units": 2,
+        "dropout": 0.1,
+        "lambda_norm": 1000.0,
+        "epochs": 30,
+        "batch_size": 256,
+        "learning_rate": 1.0e-4,
+        "frame_stride": 2,  # train on every n-th frame (neighbouring frames are nearly identical)
+    }
+}
+
+
+def check_config(cfg: dict) -> str | None:
+    a = cfg["ae"]
+    for key in ("latent", "hidden", "epochs", "batch_size", "frame_stride"):
+        if a[key] < 1:
+            return f"'ae.{key}' = {a[key]} (expected at least 1)"
+    if any((not isinstance(s, int)) or s < 1 for s in a["sizes"]):
+        return f"'ae.sizes' = {a['sizes']} (expected positive integers)"
+    return None
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from experiments.common import add_stage_arguments
+
+    add_stage_arguments(parser)
+    parser.add_argument("--sizes", default=None, help="comma-separated latent sizes to compare with PCA, e.g. 25,50,100")
+
+
+def split_test(splits: dict) -> dict:
+    """Test sequences grouped by what is new in them: the motion (training subject) or the body."""
+    train_subjects = set(splits["subjects"]["train"])
+    out = {"new_motion": [], "new_body": []}
+    for name in splits["sequences"]["test"]:
+        out["new_motion" if name.split("_", 1)[0] in train_subjects else "new_body"].append(name)
+    return out
+
+
+def load_offsets(run: Path, names, stride: int = 1):
+    """Fitted offsets of sequences, stacked: (N, V, 3) float32 metres, subject index (N,), betas per subject."""
+    from jsoft.data.store import read_fit
+
+    deltas, subj, betas, index = [], [], [], {}
+    for name in names:
+        fit = read_fit(run, name)
+        keep = ~fit["flagged"].astype(bool)
+        off = fit["offsets"][keep][::stride]
+        s = name.split("_", 1)[0]
+        if s not in index:
+            index[s] = len(betas)
+            betas.append(np.asarray(fit["beta"], np.float32))
+        deltas.append(off)
+        subj.append(np.full(len(off), index[s], np.int32))
+    return np.concatenate(deltas), np.concatenate(subj), np.stack(betas)
+
+
+def rest_of(body, betas):
+    from jsoft.body import shaped
+
+    return np.asarray(shaped(body, jnp.asarray(betas)))
+
+
+def errors(reconstruct, deltas, rests, subj, faces, chunk: int = 512) -> dict:
+    """Mean per-vertex error (mm) and mean normal error |1 - n.n'| of a reconstruction function."""
+    from jsoft.models.soft_ae import normal_error
+
+    fn = jax.jit(lambda d, r: (jnp.sum(jnp.mean(jnp.linalg.norm(reconstruct(d) - d, axis=-1), -1)),
+                               normal_error(r, d, reconstruct(d), faces) * d.shape[0]))
+    tot = np.zeros(2)
+    for i in range(0, len(deltas), chunk):
+        d = jnp.asarray(deltas[i:i + chunk])
+        tot += np.asarray(fn(d, jnp.asarray(rests[subj[i:i + chunk]])))
+    tot /= max(len(deltas), 1)
+    return {"mm": float(1000.0 * tot[0]), "normal": float(tot[1])}
+
+
+def train_ae(deltas, subj, rests, faces, a: dict, latent: int, seed: int, ckpt: Path | None, resume: bool, pca):
+    from jsoft.models import soft_ae
+    from jsoft.train import TrainConfig, fit
+
+    config = soft_ae.SoftAEConfig(latent=latent, hidden=a["hidden"], units=a["units"], dropout=a["dropout"],
+                                  lambda_norm=a["lambda_norm"])
+    params = soft_ae.init(jax.random.key(seed), config, pca)
+    rests_j, faces_j = jnp.asarray(rests), jnp.asarray(faces)
+
+    def loss_fn(p, batch, key):
+        return soft_ae.loss(p, {"delta": batch["delta"], "rest": rests_j[batch["subject"]]}, key, config, faces_j)
+
+    tc = TrainConfig(epochs=a["epochs"], batch_size=min(a["batch_size"], len(deltas)), learning_rate=a["learning_rate"],
+                     seed=seed, checkpoint_every=1000, schedule="cosine", final_lr_scale=0.1)
+    params, history = fit(loss_fn, params, {"delta": deltas, "subject": subj}, tc, ckpt_dir=ckpt, resume=resume,
+                          desc=f"ae-{latent}")
+    return params, config, history
+
+
+def figure(table, path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.4), sharey=True)
+    for ax, split in zip(axes, ("new_motion", "new_body")):
+        for method, style in (("pca", "o--"), ("ae", "s-")):
+            rows = sorted((r for r in table if r["method"] == method), key=lambda r: r["dim"])
+            ax.plot([r["dim"] for r in rows], [r[f"{split}_mm"] for r in rows], style, label=method.upper())
+        ax.set_title({"new_motion": "held-out motions", "new_body": "held-out bodies"}[split])
+        ax.set_xlabel("subspace size")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("mean vertex error (mm)")
+    axes[0].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def run(args: argparse.Namespace) -> int:
+    from experiments.common import Timer, load_body, require, setup, update_metrics
+    from jsoft import api
+    from jsoft.data.store import read_splits
+    from jsoft.models import pca as pca_lib
+    from jsoft.models import soft_ae
+
+    cfg, run_dir = setup(args, "ae")
+    require(run_dir, ["data/splits.json"], "data")
+    require(run_dir, ["fit/summary.json"], "fit")
+    out = run_dir / "soft_ae.msgpack"
+    if out.exists() and not args.force:
+        print(f"ae: {out} exists (use --force to retrain)")
+        return 0
+    a = cfg["ae"]
+    sizes = [int(s) for s in args.sizes.split(",")] if args.sizes else list(a["sizes"])
+    sizes = sorted(set(sizes) | {a["latent"]})
+    body = load_body(cfg)
+    faces = np.asarray(body.faces)
+    splits = read_splits(run_dir)
+    with Timer() as t_load:
+        deltas, subj, betas = load_offsets(run_dir, splits["sequences"]["train"], a["frame_stride"])
+        rests = rest_of(body, betas)
+        tests = {}
+        for split, names in split_test(splits).items():
+            if names:
+                d, s, b = load_offsets(run_dir, names, 1)
+                tests[split] = (d, s, rest_of(body, b))
+    print(f"ae: {len(deltas)} training frames, test: " + ", ".join(f"{k} {len(v[0])}" for k, v in tests.items()))
+    width = 2 * max(sizes)
+    with Timer() as t_pca:
+        pca_full = pca_lib.fit(jnp.asarray(deltas.reshape(len(deltas), -1)), min(width, len(deltas) - 1),
+                               key=jax.random.key(cfg["seed"]))
+    table, timings, kept = [], {}, None
+    for latent in sizes:
+        pca_l = pca_lib.truncate(pca_full, latent)
+        rec_pca = lambda d, p=pca_l: pca_lib.reconstruct(p, d.reshape(d.shape[0], -1)).reshape(d.shape)  # noqa: E731
+        row_pca = {"method": "pca", "dim": latent}
+        for split, (d, s, r) in tests.items():
+            e = errors(rec_pca, d, r, s, faces)
+            row_pca[f"{split}_mm"], row_pca[f"{split}_normal"] = e["mm"], e["normal"]
+        with Timer() as t_train:
+            params, config, history = train_ae(deltas, subj, rests, faces, a, latent, cfg["seed"],
+                                               run_dir / "logs" / f"ae_{latent}_ckpt", not args.force, pca_full)
+        rec_ae = lambda d, p=params: soft_ae.reconstruct(p, d)  # noqa: E731
+        row_ae = {"method": "ae", "dim": latent}
+        for split, (d, s, r) in tests.items():
+            e = errors(rec_ae, d, r, s, faces)
+            row_ae[f"{split}_mm"], row_ae[f"{split}_normal"] = e["mm"], e["normal"]
+        timings[str(latent)] = {"train_s": t_train.s, "steps_per_s": history.get("steps_per_s"),
+                                "final_loss": float(history["loss"][-1]) if history["loss"] else None}
+        table += [row_pca, row_ae]
+        print(f"ae: latent {latent}: PCA " + ", ".join(f"{k} {row_pca[k]:.2f}" for k in row_pca if k.endswith("_mm"))
+              + " | AE " + ", ".join(f"{k} {row_ae[k]:.2f}" for k in row_ae if k.endswith("_mm")) + f" ({t_train.s:.0f} s)")
+        api.save(run_dir / f"soft_ae_{latent}.msgpack", params, {"format": "jsoft-soft-ae-1", "config": config._asdict()})
+        if latent == a["latent"]:
+            kept = (params, config)
+    params, config = kept
+    api.save(out, params, {"format": "jsoft-soft-ae-1", "config": config._asdict()})
+    (run_dir / "figures").mkdir(exist_ok=True)
+    if tests:
+        figure(table, run_dir / "figures" / "ae_vs_pca.png")
+    beats = all(
+        r_ae[k] < r_pca[k] for r_pca, r_ae in zip(table[::2], table[1::2]) for k in r_pca if k.endswith("_mm"))
+    update_metrics(run_dir, "ae", {"table": table, "latent": a["latent"], "ae_beats_pca_everywhere": beats,
+                                   "train_frames": int(len(deltas)), "timings": timings,
+                                   "load_s": t_load.s, "pca_s": t_pca.s})
+    return 0

@@ -1,0 +1,253 @@
+"""regress: train the recurrent soft-tissue regressor (with motion transfer and mirroring) and write model.msgpack."""
+from __future__ import annotations
+
+import argparse
+import json
+from functools import partial
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+DEFAULTS = {
+    "regress": {
+        "hidden": 256,
+        "epochs": 100,
+        "batch_size": 16,  # windows per batch
+        "learning_rate": 1.0e-3,
+        "window": 240,  # frames per training window (4 s at 60 fps)
+        "warmup": 30,  # frames at a window's start (mid-sequence) left out of the loss while the state settles
+        "stride": 120,  # step between window starts
+        "raw_theta": False,  # ablation: raw joint rotations instead of theta_bar
+        "transfer": True,  # motion transfer across subjects (SoftSMPL Sec. 5.2)
+        "mirror": True,  # left-right mirrored copies of every training sequence
+        "subject_epochs": 40,  # epochs of each subject-specific regressor R_B used for transfer
+        "clip_norm": 1.0,
+    }
+}
+
+FPS = 60.0
+
+
+def check_config(cfg: dict) -> str | None:
+    r = cfg["regress"]
+    for key in ("hidden", "epochs", "batch_size", "window", "stride", "subject_epochs"):
+        if r[key] < 1:
+            return f"'regress.{key}' = {r[key]} (expected at least 1)"
+    if not 0 <= r["warmup"] < r["window"]:
+        return f"'regress.warmup' = {r['warmup']} (expected 0 <= warmup < window = {r['window']})"
+    return None
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from experiments.common import add_stage_arguments
+
+    add_stage_arguments(parser)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Sequences
+
+
+def mirror_offsets(offsets, mirror_vertices):
+    """Rest-space offsets (T, V, 3) of the left-right mirrored performance: F Delta[mirror(i)], F = diag(-1, 1, 1)."""
+    return offsets[:, mirror_vertices] * np.array([-1.0, 1.0, 1.0], offsets.dtype)
+
+
+def sequence_records(run: Path, names, body, soft_params, pose_params, raw_theta: bool, mirror: bool):
+    """Per training sequence: {"name", "subject", "motion", "gamma" (T, D), "beta" (B,), "z" (T, L)} (+ mirrors)."""
+    from jsoft import api
+    from jsoft.data.store import read_fit
+    from jsoft.models import soft_ae
+    from jsoft.motion import mirror as mirror_motion
+
+    params = {"pose_ae": None if raw_theta else pose_params}
+    desc = jax.jit(lambda th, tr: api.descriptor({k: v for k, v in params.items() if v is not None}, th, tr, FPS))
+    enc = jax.jit(lambda o: soft_ae.encode(soft_params, o))
+    out = []
+    for name in names:
+        fit = read_fit(run, name)
+        keep = ~fit["flagged"].astype(bool)
+        variants = [("", fit["theta"], fit["trans"], fit["offsets"])]
+        if mirror:
+            th_m, tr_m = mirror_motion(fit["theta"], fit["trans"], body, fit["beta"])
+            variants.append(("~mirror", th_m, tr_m, mirror_offsets(fit["offsets"], np.asarray(body.mirror_vertices))))
+        subject, motion = split_name(name)
+        for tag, th, tr, off in variants:
+            gamma = np.asarray(desc(jnp.asarray(th, jnp.float32), jnp.asarray(tr, jnp.float32)))
+            z = np.asarray(enc(jnp.asarray(off, jnp.float32)))
+            out.append({"name": name + tag, "subject": subject, "motion": motion + tag, "gamma": gamma,
+                        "beta": np.asarray(fit["beta"], np.float32), "z": z, "mask": keep.astype(np.float32)})
+    return out
+
+
+def split_name(name: str) -> tuple[str, str]:
+    """'<subject>_<motion>' -> (subject, motion): subjects are the part before the first underscore."""
+    subject, _, motion = name.partition("_")
+    return subject, motion
+
+
+def windows(records, length: int, warmup: int, stride: int) -> dict:
+    """Training windows over sequences: gamma (N, W, D), beta (N, B), z (N, W, L), mask (N, W).
+
+    A window that starts mid-sequence begins with a zero GRU state, unlike inference; its first `warmup`
+    frames are left out of the loss so the model learns from frames whose state has settled. Windows that
+    start at frame 0 keep every frame. Short sequences and tails are zero-padded with mask 0.
+    """
+    g, b, z, m = [], [], [], []
+    for r in records:
+        t = len(r["gamma"])
+        starts = list(range(0, max(t - length, 0) + 1, stride))
+        if starts[-1] + length < t:
+            starts.append(t - length)
+        for s in starts:
+            sl = slice(s, min(s + length, t))
+            n = sl.stop - sl.start
+            pad = lambda a: np.concatenate([a[sl], np.zeros((length - n,) + a.shape[1:], a.dtype)])  # noqa: E731
+            mask = pad(r["mask"])
+            if s > 0:
+                mask[:warmup] = 0.0
+            g.append(pad(r["gamma"]))
+            z.append(pad(r["z"]))
+            m.append(mask)
+            b.append(r["beta"])
+    return {"gamma": np.stack(g).astype(np.float32), "beta": np.stack(b).astype(np.float32),
+            "z": np.stack(z).astype(np.float32), "mask": np.stack(m).astype(np.float32)}
+
+
+# ---------------------------------------------------------------------------------------------------
+# Training
+
+
+def train(records, rcfg: dict, seed: int, ckpt_dir: Path | None, epochs: int | None = None, desc: str = "regress",
+          resume: bool = True):
+    """Fit one regressor on records; returns (params, history)."""
+    from jsoft.models import regressor
+    from jsoft.train import TrainConfig, fit
+
+    data = windows(records, rcfg["window"], rcfg["warmup"], rcfg["stride"])
+    config = regressor.RegressorConfig(hidden=rcfg["hidden"])
+    key = jax.random.key(seed)
+    # Normalisation statistics from valid frames only (padding would pull the means to zero).
+    valid = data["mask"] > 0
+    params = regressor.init(key, config, data["gamma"][valid][None], data["beta"], data["z"][valid][None])
+    tc = TrainConfig(epochs=epochs or rcfg["epochs"], batch_size=min(rcfg["batch_size"], len(data["gamma"])),
+                     learning_rate=rcfg["learning_rate"], clip_norm=rcfg["clip_norm"], seed=seed,
+                     schedule="cosine", final_lr_scale=0.1, checkpoint_every=500)
+    return fit(partial(regressor.loss, config=config), params, data, tc, ckpt_dir=ckpt_dir, resume=resume, desc=desc)
+
+
+def predict_codes(params, gamma, beta):
+    from jsoft.models import regressor
+
+    z, _ = jax.jit(regressor.apply)(params, jnp.asarray(gamma), jnp.asarray(beta))
+    return np.asarray(z)
+
+
+def transfer(records, rcfg: dict, seed: int, ckpt_root: Path | None, resume: bool = True):
+    """Motion transfer: subject B performing every other subject's motions, predicted by R_B.
+
+    For each training subject B a subject-specific regressor R_B is trained on B's own sequences; it then
+    maps the descriptor of each motion that B never performed (captured on another subject A) to B's
+    soft-tissue codes. The new sequences pair A's motion with B's shape, so the final regressor cannot tie
+    a shape to one subject's motion style.
+    """
+    subjects = sorted({r["subject"] for r in records})
+    new = []
+    for k, b in enumerate(subjects):
+        own = [r for r in records if r["subject"] == b]
+        done = {r["motion"] for r in own}
+        params, _ = train(own, rcfg, seed + 1000 + k, None if ckpt_root is None else ckpt_root / f"R_{b}",
+                          epochs=rcfg["subject_epochs"], desc=f"R_{b}", resume=resume)
+        beta_b = own[0]["beta"]
+        for r in records:
+            if r["subject"] == b or r["motion"] in done:
+                continue
+            done.add(r["motion"])
+            z = predict_codes(params, r["gamma"][None], beta_b[None])[0]
+            new.append({"name": f"{b}_{r['motion']}~from_{r['subject']}", "subject": b, "motion": r["motion"],
+                        "gamma": r["gamma"], "beta": beta_b, "z": z, "mask": r["mask"]})
+    return new
+
+
+def assemble(soft_params, pose_params, reg_params, raw_theta: bool) -> dict:
+    model = {"regressor": reg_params, "soft_ae": soft_params}
+    if not raw_theta:
+        model["pose_ae"] = pose_params
+    return model
+
+
+def train_variant(run: Path, cfg: dict, body, overrides: dict | None = None, out_dir: Path | None = None,
+                  force: bool = False) -> dict:
+    """Train one regressor variant (the full model, or an ablation via overrides) and write its model file."""
+    from experiments.common import Timer
+    from jsoft import api
+    from jsoft.data.store import read_splits
+
+    rcfg = dict(cfg["regress"], **(overrides or {}))
+    out_dir = Path(out_dir or run)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    soft_params, soft_meta = api.load(run / "soft_ae.msgpack")
+    pose_params, _ = api.load(run / "pose_ae.msgpack")
+    splits = read_splits(run)
+    with Timer() as t_prep:
+        records = sequence_records(run, splits["sequences"]["train"], body, soft_params, pose_params,
+                                   rcfg["raw_theta"], rcfg["mirror"])
+    ckpt = out_dir / "logs" / "regress_ckpt"
+    with Timer() as t_transfer:
+        extra = transfer(records, rcfg, cfg["seed"], out_dir / "logs" / "transfer", resume=not force) if rcfg["transfer"] else []
+    with Timer() as t_train:
+        params, history = train(records + extra, rcfg, cfg["seed"], ckpt, resume=not force)
+    api.save(out_dir / "regressor.msgpack", params, {"format": "jsoft-regressor-1", "config": rcfg})
+    model = assemble(soft_params, pose_params, params, rcfg["raw_theta"])
+    meta = {"fps": FPS, "raw_theta": rcfg["raw_theta"], "transfer": rcfg["transfer"], "mirror": rcfg["mirror"],
+            "soft_ae": soft_meta.get("config"), "regress": rcfg, "body": body.info.get("name"),
+            "num_betas": body.num_betas, "num_vertices": body.num_vertices}
+    api.save(out_dir / "model.msgpack", model, meta)
+    return {"train_s": t_train.s, "transfer_s": t_transfer.s, "prepare_s": t_prep.s,
+            "sequences": len(records), "transferred_sequences": len(extra),
+            "windows_per_epoch": history.get("samples_per_epoch"), "steps_per_s": history.get("steps_per_s"),
+            "final_loss": float(history["loss"][-1]) if history["loss"] else None}
+
+
+def evaluate(run: Path, model, body, names) -> dict:
+    """Mean offset error (mm) against the simulator's truth on sequences `names`, and for zero offsets."""
+    from jsoft import api
+    from jsoft.data.store import read_fit, read_truth
+    from jsoft.metrics import vertex_error_mm
+
+    ours, zero = [], []
+    for name in names:
+        truth = read_truth(run, name)
+        fit = read_fit(run, name)
+        gamma = api.descriptor(model, jnp.asarray(fit["theta"]), jnp.asarray(fit["trans"]), FPS)
+        pred = np.asarray(jax.jit(api.apply)(model, gamma, jnp.asarray(fit["beta"])))
+        ours.append(vertex_error_mm(pred, truth["offsets"]))
+        zero.append(vertex_error_mm(np.zeros_like(truth["offsets"]), truth["offsets"]))
+    return {"offsets_mm": float(np.mean(ours)) if ours else None, "zero_mm": float(np.mean(zero)) if zero else None,
+            "sequences": len(names)}
+
+
+def run(args: argparse.Namespace) -> int:
+    from experiments.common import load_body, require, setup, update_metrics
+    from jsoft import api
+    from jsoft.data.store import read_splits
+
+    cfg, run_dir = setup(args, "regress")
+    require(run_dir, ["data/splits.json"], "data")
+    require(run_dir, ["fit/summary.json"], "fit")
+    require(run_dir, ["soft_ae.msgpack"], "ae")
+    require(run_dir, ["pose_ae.msgpack"], "pose")
+    if (run_dir / "model.msgpack").exists() and not args.force:
+        print(f"regress: {run_dir / 'model.msgpack'} exists (use --force to retrain)")
+        return 0
+    body = load_body(cfg)
+    report = train_variant(run_dir, cfg, body, force=args.force)
+    model, _ = api.load(run_dir / "model.msgpack")
+    splits = read_splits(run_dir)
+    report["held_out"] = evaluate(run_dir, model, body, splits["sequences"]["test"])
+    update_metrics(run_dir, "regress", report)
+    print(f"regress: held-out offsets {report['held_out']['offsets_mm']:.2f} mm (zero offsets "
+          f"{report['held_out']['zero_mm']:.2f} mm), trained in {report['train_s']:.0f} s")
+    return 0
