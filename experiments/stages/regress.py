@@ -55,15 +55,16 @@ def mirror_offsets(offsets, mirror_vertices):
     return offsets[:, mirror_vertices] * np.array([-1.0, 1.0, 1.0], offsets.dtype)
 
 
-def sequence_records(run: Path, names, body, soft_params, pose_params, raw_theta: bool, mirror: bool):
-    """Per training sequence: {"name", "subject", "motion", "gamma" (T, D), "beta" (B,), "z" (T, L)} (+ mirrors)."""
+def sequence_records(run: Path, names, body, soft_params, pose_params, mirror: bool):
+    """Per training sequence (and its mirror): {"name", "subject", "motion", "gamma_bar" (T, D), "gamma_raw"
+    (T, D'), "beta" (B,), "z" (T, L), "mask" (T,)}: both descriptors, so every variant shares one pass."""
     from jsoft import api
     from jsoft.data.store import read_fit
     from jsoft.models import soft_ae
     from jsoft.motion import mirror as mirror_motion
 
-    params = {"pose_ae": None if raw_theta else pose_params}
-    desc = jax.jit(lambda th, tr: api.descriptor({k: v for k, v in params.items() if v is not None}, th, tr, FPS))
+    desc_bar = jax.jit(lambda th, tr: api.descriptor({"pose_ae": pose_params}, th, tr, FPS))
+    desc_raw = jax.jit(lambda th, tr: api.descriptor({}, th, tr, FPS))
     enc = jax.jit(lambda o: soft_ae.encode(soft_params, o))
     out = []
     for name in names:
@@ -75,11 +76,18 @@ def sequence_records(run: Path, names, body, soft_params, pose_params, raw_theta
             variants.append(("~mirror", th_m, tr_m, mirror_offsets(fit["offsets"], np.asarray(body.mirror_vertices))))
         subject, motion = split_name(name)
         for tag, th, tr, off in variants:
-            gamma = np.asarray(desc(jnp.asarray(th, jnp.float32), jnp.asarray(tr, jnp.float32)))
-            z = np.asarray(enc(jnp.asarray(off, jnp.float32)))
-            out.append({"name": name + tag, "subject": subject, "motion": motion + tag, "gamma": gamma,
-                        "beta": np.asarray(fit["beta"], np.float32), "z": z, "mask": keep.astype(np.float32)})
+            th, tr = jnp.asarray(th, jnp.float32), jnp.asarray(tr, jnp.float32)
+            out.append({"name": name + tag, "subject": subject, "motion": motion + tag,
+                        "gamma_bar": np.asarray(desc_bar(th, tr)), "gamma_raw": np.asarray(desc_raw(th, tr)),
+                        "beta": np.asarray(fit["beta"], np.float32), "z": np.asarray(enc(jnp.asarray(off, jnp.float32))),
+                        "mask": keep.astype(np.float32)})
     return out
+
+
+def with_gamma(records, raw_theta: bool):
+    """The records with the variant's descriptor under "gamma"."""
+    key = "gamma_raw" if raw_theta else "gamma_bar"
+    return [dict(r, gamma=r[key]) for r in records]
 
 
 def split_name(name: str) -> tuple[str, str]:
@@ -148,26 +156,48 @@ def predict_codes(params, gamma, beta):
 def transfer(records, rcfg: dict, seed: int, ckpt_root: Path | None, resume: bool = True):
     """Motion transfer: subject B performing every other subject's motions, predicted by R_B.
 
-    For each training subject B a subject-specific regressor R_B is trained on B's own sequences; it then
-    maps the descriptor of each motion that B never performed (captured on another subject A) to B's
-    soft-tissue codes. The new sequences pair A's motion with B's shape, so the final regressor cannot tie
-    a shape to one subject's motion style.
+    For each training subject B a subject-specific regressor R_B (on theta_bar descriptors) is trained on
+    B's own sequences; it then maps the descriptor of each motion that B never performed (captured on
+    another subject A) to B's soft-tissue codes. The new sequences pair A's motion with B's shape, so the
+    final regressor cannot tie a shape to one subject's motion style. Returns records with both
+    descriptors of A's motion, B's beta and the predicted codes.
     """
     subjects = sorted({r["subject"] for r in records})
+    bar = with_gamma(records, raw_theta=False)
     new = []
     for k, b in enumerate(subjects):
-        own = [r for r in records if r["subject"] == b]
+        own = [r for r in bar if r["subject"] == b]
         done = {r["motion"] for r in own}
         params, _ = train(own, rcfg, seed + 1000 + k, None if ckpt_root is None else ckpt_root / f"R_{b}",
                           epochs=rcfg["subject_epochs"], desc=f"R_{b}", resume=resume)
         beta_b = own[0]["beta"]
-        for r in records:
+        for r in bar:
             if r["subject"] == b or r["motion"] in done:
                 continue
             done.add(r["motion"])
             z = predict_codes(params, r["gamma"][None], beta_b[None])[0]
             new.append({"name": f"{b}_{r['motion']}~from_{r['subject']}", "subject": b, "motion": r["motion"],
-                        "gamma": r["gamma"], "beta": beta_b, "z": z, "mask": r["mask"]})
+                        "gamma_bar": r["gamma_bar"], "gamma_raw": r["gamma_raw"], "beta": beta_b, "z": z,
+                        "mask": r["mask"]})
+    return new
+
+
+def cached_transfer(records, rcfg: dict, seed: int, folder: Path, resume: bool = True):
+    """`transfer`, stored in folder/transferred.npz so every variant of a run reuses the same sequences."""
+    from jsoft.files import read_npz, save_npz
+
+    path = folder / "transferred.npz"
+    keys = ("gamma_bar", "gamma_raw", "beta", "z", "mask")
+    if resume and path.exists():
+        d = read_npz(path, "transferred sequences written by the regress stage")
+        meta = json.loads(str(d["meta"]))
+        return [{"name": m["name"], "subject": m["subject"], "motion": m["motion"],
+                 **{k: d[f"{i}_{k}"] for k in keys}} for i, m in enumerate(meta)]
+    new = transfer(records, rcfg, seed, folder, resume)
+    arrays = {f"{i}_{k}": r[k] for i, r in enumerate(new) for k in keys}
+    arrays["meta"] = np.asarray(json.dumps([{k: r[k] for k in ("name", "subject", "motion")} for r in new]))
+    folder.mkdir(parents=True, exist_ok=True)
+    save_npz(path, arrays)
     return new
 
 
@@ -179,7 +209,7 @@ def assemble(soft_params, pose_params, reg_params, raw_theta: bool) -> dict:
 
 
 def train_variant(run: Path, cfg: dict, body, overrides: dict | None = None, out_dir: Path | None = None,
-                  force: bool = False) -> dict:
+                  force: bool = False, records=None) -> dict:
     """Train one regressor variant (the full model, or an ablation via overrides) and write its model file."""
     from experiments.common import Timer
     from jsoft import api
@@ -190,15 +220,18 @@ def train_variant(run: Path, cfg: dict, body, overrides: dict | None = None, out
     out_dir.mkdir(parents=True, exist_ok=True)
     soft_params, soft_meta = api.load(run / "soft_ae.msgpack")
     pose_params, _ = api.load(run / "pose_ae.msgpack")
-    splits = read_splits(run)
     with Timer() as t_prep:
-        records = sequence_records(run, splits["sequences"]["train"], body, soft_params, pose_params,
-                                   rcfg["raw_theta"], rcfg["mirror"])
-    ckpt = out_dir / "logs" / "regress_ckpt"
+        if records is None:
+            records = sequence_records(run, read_splits(run)["sequences"]["train"], body, soft_params, pose_params,
+                                       rcfg["mirror"])
+        if not rcfg["mirror"]:
+            records = [r for r in records if not r["name"].endswith("~mirror")]
     with Timer() as t_transfer:
-        extra = transfer(records, rcfg, cfg["seed"], out_dir / "logs" / "transfer", resume=not force) if rcfg["transfer"] else []
+        extra = cached_transfer(records, rcfg, cfg["seed"], run / "logs" / f"transfer{'' if rcfg['mirror'] else '_nomirror'}",
+                                resume=not force) if rcfg["transfer"] else []
     with Timer() as t_train:
-        params, history = train(records + extra, rcfg, cfg["seed"], ckpt, resume=not force)
+        params, history = train(with_gamma(records + extra, rcfg["raw_theta"]), rcfg, cfg["seed"],
+                                out_dir / "logs" / "regress_ckpt", resume=not force)
     api.save(out_dir / "regressor.msgpack", params, {"format": "jsoft-regressor-1", "config": rcfg})
     model = assemble(soft_params, pose_params, params, rcfg["raw_theta"])
     meta = {"fps": FPS, "raw_theta": rcfg["raw_theta"], "transfer": rcfg["transfer"], "mirror": rcfg["mirror"],
@@ -207,7 +240,7 @@ def train_variant(run: Path, cfg: dict, body, overrides: dict | None = None, out
     api.save(out_dir / "model.msgpack", model, meta)
     return {"train_s": t_train.s, "transfer_s": t_transfer.s, "prepare_s": t_prep.s,
             "sequences": len(records), "transferred_sequences": len(extra),
-            "windows_per_epoch": history.get("samples_per_epoch"), "steps_per_s": history.get("steps_per_s"),
+            "steps_per_s": history.get("steps_per_s"),
             "final_loss": float(history["loss"][-1]) if history["loss"] else None}
 
 

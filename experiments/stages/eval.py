@@ -1,0 +1,428 @@
+"""eval: reproduce SoftSMPL's evaluation (baselines, ablations, speed vs shape, runtime) and write report.md."""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+DEFAULTS = {
+    "eval": {
+        "variants": ["raw_theta", "theta_bar", "transfer", "full"],
+        "dyna_latent": 50,
+        "beta1": [-2.5, -2.0, -1.5, -1.0, -0.5, 0.0, 0.5],
+        "speed_sequences": 2,  # test sequences for the speed-vs-beta[1] curve
+        "speed_frames": 300,  # frames of each (after 30 burn-in frames)
+        "render_clips": ["01_01", "09_10"],  # new motion + new subject renders (Figure 8)
+        "render_frames": 4,
+        "gif_frames": 90,
+        "runtime_repeats": 200,
+    }
+}
+
+# Regressor switches of each ablation (Figure 7): pose input and motion transfer.
+VARIANTS = {
+    "raw_theta": {"raw_theta": True, "transfer": False},
+    "theta_bar": {"raw_theta": False, "transfer": False},
+    "transfer": {"raw_theta": True, "transfer": True},
+    "full": {"raw_theta": False, "transfer": True},
+}
+FPS = 60.0
+
+
+def check_config(cfg: dict) -> str | None:
+    unknown = [v for v in cfg["eval"]["variants"] if v not in VARIANTS]
+    if unknown:
+        return f"'eval.variants' has unknown {unknown} (expected some of {list(VARIANTS)})"
+    return None
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from experiments.common import add_stage_arguments
+
+    add_stage_arguments(parser)
+
+
+def test_groups(splits: dict) -> dict:
+    """Test sequences by what is new: the motion, the body, or both (motion names drop the subject part)."""
+    train_subjects = set(splits["subjects"]["train"])
+    train_motions = {n.split("_", 1)[1] for n in splits["sequences"]["train"]}
+    groups = {"new_motion": [], "new_body": [], "new_both": []}
+    for name in splits["sequences"]["test"]:
+        subject, motion = name.split("_", 1)
+        if subject in train_subjects:
+            groups["new_motion"].append(name)
+        else:
+            groups["new_body" if motion in train_motions else "new_both"].append(name)
+    return groups
+
+
+# ---------------------------------------------------------------------------------------------------
+# Models under test: each a function (theta, trans, beta) -> offsets (T, V, 3)
+
+
+def regressor_model(params):
+    from jsoft import api
+
+    @jax.jit
+    def predict(theta, trans, beta):
+        return api.apply(params, api.descriptor(params, theta, trans, FPS), beta)
+
+    return lambda th, tr, b: np.asarray(predict(jnp.asarray(th, jnp.float32), jnp.asarray(tr, jnp.float32),
+                                                jnp.asarray(b, jnp.float32)))
+
+
+def dyna_model(run, body, names, latent, seed):
+    from jsoft.data.store import read_fit
+    from jsoft.models import dyna_baseline
+    from jsoft.sim.regions import fatness
+
+    seqs = []
+    for name in names:
+        f = read_fit(run, name)
+        keep = ~f["flagged"].astype(bool)
+        if keep.all():
+            seqs.append({"offsets": f["offsets"], "theta": f["theta"], "trans": f["trans"],
+                         "phi": float(fatness(body, f["beta"]))})
+    n = sum(len(s["offsets"]) for s in seqs)
+    params, report = dyna_baseline.fit(seqs, latent=min(latent, n - 1), fps=FPS, key=jax.random.key(seed))
+
+    def predict(th, tr, b):
+        return np.asarray(dyna_baseline.predict(params, th, tr, FPS, float(fatness(body, b))))
+
+    return predict, report
+
+
+def zero_model(body):
+    return lambda th, tr, b: np.zeros((len(th), body.num_vertices, 3), np.float32)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Measures
+
+
+def errors_table(run, body, models: dict, groups: dict) -> list[dict]:
+    """Mean offset and posed-vertex error (mm) against the simulator's truth, per model and split."""
+    from jsoft.body import skin
+    from jsoft.data.store import read_truth
+    from jsoft.metrics import vertex_error_mm
+
+    pose = jax.jit(lambda b, th, tr, off: skin(body, b, th, tr, off))
+    rows = []
+    for split, names in groups.items():
+        if not names:
+            continue
+        acc = {m: [0.0, 0.0, 0] for m in models}
+        for name in names:
+            t = read_truth(run, name)
+            truth_posed = np.asarray(pose(t["beta"], t["theta"], t["trans"], t["offsets"]))
+            for m, fn in models.items():
+                pred = fn(t["theta"], t["trans"], t["beta"])
+                posed = np.asarray(pose(t["beta"], t["theta"], t["trans"], pred))
+                n = len(pred)
+                acc[m][0] += vertex_error_mm(pred, t["offsets"]) * n
+                acc[m][1] += vertex_error_mm(posed, truth_posed) * n
+                acc[m][2] += n
+        for m, (o, v, n) in acc.items():
+            rows.append({"model": m, "split": split, "offsets_mm": o / n, "vertices_mm": v / n, "frames": n})
+    return rows
+
+
+def speed_curves(run, body, models: dict, names, beta1, frames: int, sim_config=None) -> dict:
+    """Mean vertex speed (mm/s) of the offsets vs beta[1] (other betas 0), per model and for the simulator."""
+    from jsoft.data.store import read_truth
+    from jsoft.metrics import offset_speed_mm_s
+    from jsoft.sim import simulate
+
+    out = {"beta1": list(beta1), "truth": [], **{m: [] for m in models}}
+    burn = 30
+    for b1 in beta1:
+        beta = np.zeros(body.num_betas, np.float32)
+        beta[1] = b1
+        sums = {k: 0.0 for k in out if k != "beta1"}
+        for name in names:
+            t = read_truth(run, name)
+            th, tr = t["theta"][:frames], t["trans"][:frames]
+            pad_th = np.concatenate([np.repeat(th[:1], burn, 0), th])
+            pad_tr = np.concatenate([np.repeat(tr[:1], burn, 0), tr])
+            sim = simulate(body, beta, pad_th, pad_tr, name=f"{name}@beta1={b1}")
+            sums["truth"] += offset_speed_mm_s(sim.offsets, FPS)
+            for m, fn in models.items():
+                sums[m] += offset_speed_mm_s(fn(th, tr, beta), FPS)
+        for k, v in sums.items():
+            out[k].append(v / len(names))
+    return out
+
+
+def runtime_profile(params, body, repeats: int) -> dict:
+    """Median ms per frame of the three parts of one streaming step (one avatar, after compilation)."""
+    from jsoft.models import pose_ae, regressor, soft_ae
+
+    theta = jnp.zeros((body.num_joints, 3))
+    beta = jnp.zeros(body.num_betas)
+    state = jnp.zeros(regressor.state_size(params["regressor"]))
+    d = params["regressor"]["norm"]["gamma"]["mean"].shape[-1]
+    gamma = jnp.zeros(d)
+    z = jnp.zeros(params["soft_ae"]["decoder"]["up"]["w"].shape[0])
+    parts = {
+        "pose_encoder": (jax.jit(lambda t: pose_ae.encode_pose(params["pose_ae"], t)), (theta,)) if "pose_ae" in params else None,
+        "regressor": (jax.jit(lambda s, g, b: regressor.step(params["regressor"], s, g, b)), (state, gamma, beta)),
+        "decoder": (jax.jit(lambda zz: soft_ae.decode(params["soft_ae"], zz)), (z,)),
+    }
+    out = {}
+    for name, item in parts.items():
+        if item is None:
+            out[name] = 0.0
+            continue
+        fn, args = item
+        jax.block_until_ready(fn(*args))
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(*args))
+            times.append(time.perf_counter() - t0)
+        out[name] = 1000.0 * float(np.median(times))
+    out["total"] = sum(out.values())
+    out["device"] = jax.devices()[0].device_kind
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------
+# Figures and renders
+
+
+def plot_speed(curves: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    styles = {"truth": ("k", "-", "simulator truth"), "full": ("#d6278e", "-", "full (ours)"),
+              "transfer": ("#2a9d8f", "--", "motion transfer only"), "theta_bar": ("#e9c46a", "--", "theta_bar only"),
+              "raw_theta": ("#8d99ae", ":", "raw theta"), "dyna": ("#1d3557", "-.", "Dyna-style baseline")}
+    for key, (c, ls, label) in styles.items():
+        if key in curves:
+            ax.plot(curves["beta1"], curves[key], color=c, linestyle=ls, marker="o", ms=3, label=label)
+    ax.set_xlabel("beta[1] (negative = heavier)")
+    ax.set_ylabel("mean vertex speed of offsets (mm/s)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+    plt.close(fig)
+
+
+def render_clips(model_params, body, clips, frames: int, gif_frames: int, out: Path) -> dict:
+    """Figure-8 style frames (new motion, new subject) and a GIF of a heavy and a thin body running."""
+    from PIL import Image
+
+    from experiments.common import clip_files, mocap_folder
+    from jsoft import api
+    from jsoft.body import skin
+    from jsoft.motion import load_bvh, resample, retarget
+    from jsoft.viz.render import colormap, render, save_png, tile
+
+    shapes = {"heavy (beta1 = -2)": -2.0, "thin (beta1 = +0.5)": 0.5}
+    files = {p.name.split(".")[0]: p for p in clip_files(mocap_folder())}
+    written = {}
+    faces = np.asarray(body.faces)
+    for clip in clips:
+        if clip not in files:
+            continue
+        images, labels = [], []
+        strips = {}
+        for label, b1 in shapes.items():
+            beta = np.zeros(body.num_betas, np.float32)
+            beta[1] = b1
+            theta, trans, fps = retarget(load_bvh(files[clip]), body, beta)
+            theta, trans = resample(theta, trans, fps, FPS)
+            theta, trans = theta[:600], trans[:600]
+            off = np.asarray(jax.jit(api.apply)(model_params, api.descriptor(model_params, jnp.asarray(theta),
+                                                                              jnp.asarray(trans), FPS), jnp.asarray(beta)))
+            mag = np.linalg.norm(off, axis=-1) * 1000
+            posed = np.asarray(jax.jit(lambda th, tr, o: skin(body, jnp.asarray(beta), th, tr, o))(theta, trans, off))
+            # Frames with the most soft-tissue motion, spread over the clip.
+            speed = np.linalg.norm(np.diff(off, axis=0), axis=-1).mean(1)
+            picks = sorted(np.argsort(speed)[::-1][: frames * 8:8][:frames]) if len(speed) > frames else range(len(posed))
+            for f in picks:
+                images.append(render(posed[f] - np.array([trans[f][0], 0, trans[f][2]]), faces,
+                                     colors=colormap(mag[f], 0.0, 30.0), size=(240, 300)))
+                labels.append(f"{clip} {label} t={f / FPS:.2f}s")
+            strips[label] = (posed, mag, trans)
+        save_png(out / f"{clip}_colormap.png", tile(images, cols=frames, labels=labels))
+        written[clip] = f"renders/{clip}_colormap.png"
+        if clip.startswith("09"):
+            gif = []
+            n = min(gif_frames, min(len(v[0]) for v in strips.values()))
+            for f in range(n):
+                row = [render(p[f] - np.array([tr[f][0], 0, tr[f][2]]), faces, colors=colormap(m[f], 0.0, 30.0),
+                              view="side", size=(200, 260)) for p, m, tr in strips.values()]
+                gif.append(Image.fromarray(np.concatenate(row, axis=1)))
+            gif[0].save(out / f"{clip}_heavy_thin.gif", save_all=True, append_images=gif[1:], duration=int(1000 / 30), loop=0)
+            written[f"{clip}_gif"] = f"renders/{clip}_heavy_thin.gif"
+    return written
+
+
+# ---------------------------------------------------------------------------------------------------
+# Report
+
+
+def _table(rows, cols, fmt="{:.2f}") -> str:
+    head = "| " + " | ".join(cols) + " |\n|" + "---|" * len(cols) + "\n"
+    body = ""
+    for r in rows:
+        body += "| " + " | ".join(fmt.format(r[c]) if isinstance(r[c], float) else str(r[c]) for c in cols) + " |\n"
+    return head + body
+
+
+def write_report(run: Path, metrics: dict, renders: dict, claims: list[str]) -> None:
+    from experiments.common import write_text
+
+    ev = metrics["eval"]
+    lines = [f"# jsoft evaluation report: run `{run.name}`", "",
+             "Everything below is measured on this run's held-out data against the simulator's known truth "
+             "(see `metrics.json` for the numbers in machine-readable form).", "", "## Claims", ""]
+    lines += [f"- {c}" for c in claims] + [""]
+    lines += ["## Errors on held-out data (mean per-vertex, mm)", "",
+              "`new_motion`: training subjects, motions they never performed; `new_body`: test subjects; "
+              "`new_both`: test subjects performing motions no training subject performed.", ""]
+    splits = sorted({r["split"] for r in ev["errors"]})
+    models = list(dict.fromkeys(r["model"] for r in ev["errors"]))
+    rows = []
+    for m in models:
+        row = {"model": m}
+        for s in splits:
+            hit = [r for r in ev["errors"] if r["model"] == m and r["split"] == s]
+            row[f"{s} offsets"] = hit[0]["offsets_mm"] if hit else "-"
+            row[f"{s} vertices"] = hit[0]["vertices_mm"] if hit else "-"
+        rows.append(row)
+    lines += [_table(rows, ["model"] + [f"{s} {k}" for s in splits for k in ("offsets", "vertices")]), ""]
+    if "ae" in metrics:
+        lines += ["## Soft-tissue subspace: autoencoder vs PCA (Table 1)", "",
+                  _table(metrics["ae"]["table"], ["method", "dim"] + [k for k in metrics["ae"]["table"][0] if k.endswith("_mm")]),
+                  "", "![AE vs PCA](figures/ae_vs_pca.png)", ""]
+    lines += ["## Generalisation to new shapes (Figure 7)", "",
+              "Mean vertex speed of the offsets (mm/s) as beta[1] goes from heavy to thin, averaged over "
+              f"{len(ev['speed_sequences'])} test sequences ({', '.join(ev['speed_sequences'])}).", "",
+              _table([{"beta1": b, **{k: ev["speed_vs_beta1"][k][i] for k in ev["speed_vs_beta1"] if k != "beta1"}}
+                      for i, b in enumerate(ev["speed_vs_beta1"]["beta1"])],
+                     ["beta1"] + [k for k in ev["speed_vs_beta1"] if k != "beta1"], "{:.1f}"), "",
+              "![speed vs beta1](figures/speed_vs_beta1.png)", ""]
+    if "pose" in metrics:
+        lines += ["## Deshaped pose space (Figure 5)", "",
+                  f"D_mesh(E_pose(theta)) reproduces held-out poses to {metrics['pose']['mesh_error_mm']:.1f} mm "
+                  "mean vertex error while dropping subject-specific detail.", "",
+                  "![pose normalisation](figures/pose_normalisation.png)", ""]
+    lines += ["## New motion and new subject on mocap (Figure 8)", ""]
+    for key, path in renders.items():
+        lines += [f"![{key}]({path})", ""]
+    rt = ev["runtime_ms"]
+    lines += ["## Runtime per frame, one avatar (ms)", "",
+              f"On {rt.get('device', 'cpu')} ({rt.get('machine', '')}); the paper reports 0.6 / 1.9 / 2.3 = 4.8 ms "
+              "on a GTX 1080 with TensorRT.", "",
+              _table([{k: v for k, v in rt.items() if k in ("pose_encoder", "regressor", "decoder", "total")}],
+                     ["pose_encoder", "regressor", "decoder", "total"], "{:.3f}"), ""]
+    if "dyna" in ev:
+        lines += ["## Dyna-style baseline", "", f"Ridge weight {ev['dyna']['ridge']} chosen on free-running rollouts "
+                  f"(rollout error on training sequences {ev['dyna']['rollout_mm']:.2f} mm).", ""]
+    write_text(run / "report.md", "\n".join(lines))
+
+
+def claims_of(errors, curves) -> list[str]:
+    out = []
+
+    def err(model, split):
+        hit = [r for r in errors if r["model"] == model and r["split"] == split]
+        return hit[0]["offsets_mm"] if hit else None
+
+    for split in ("new_motion", "new_body", "new_both"):
+        f, z, d = err("full", split), err("zero", split), err("dyna", split)
+        if f is None:
+            continue
+        verdict = "reproduced" if (z is None or f < z) and (d is None or f < d) else "NOT reproduced"
+        out.append(f"{split}: full model {f:.2f} mm vs zero offsets {z:.2f} mm and Dyna-style {d:.2f} mm: {verdict}.")
+    for m in ("full", "dyna", "truth"):
+        if m in curves:
+            c = np.asarray(curves[m])
+            mono = bool(np.all(np.diff(c) <= 1e-6))
+            out.append(f"speed vs beta[1], {m}: {c[0]:.1f} mm/s at beta1 = {curves['beta1'][0]} to {c[-1]:.1f} mm/s at "
+                       f"{curves['beta1'][-1]} (range ratio {c.max() / max(c.min(), 1e-9):.2f}), "
+                       f"{'monotone' if mono else 'not monotone'}.")
+    if "full" in curves and "dyna" in curves:
+        wf = max(curves["full"]) - min(curves["full"])
+        wd = max(curves["dyna"]) - min(curves["dyna"])
+        out.append(f"range of speeds: full {wf:.1f} mm/s vs Dyna-style {wd:.1f} mm/s: "
+                   f"{'wider (reproduced)' if wf > wd else 'NOT wider'}.")
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    import platform
+
+    from experiments.common import Timer, load_body, read_metrics, require, setup, update_metrics
+    from experiments.stages import regress
+    from jsoft import api
+    from jsoft.data.store import read_splits
+
+    cfg, run_dir = setup(args, "eval")
+    for path, stage in (("data/splits.json", "data"), ("fit/summary.json", "fit"), ("soft_ae.msgpack", "ae"),
+                        ("pose_ae.msgpack", "pose"), ("model.msgpack", "regress")):
+        require(run_dir, [path], stage)
+    if (run_dir / "report.md").exists() and "eval" in read_metrics(run_dir) and not args.force:
+        print(f"eval: {run_dir / 'report.md'} exists (use --force to redo)")
+        return 0
+    e = cfg["eval"]
+    body = load_body(cfg)
+    splits = read_splits(run_dir)
+    groups = test_groups(splits)
+    timings = {}
+    # Ablations share the per-sequence descriptors and the transferred sequences with the full model.
+    models = {"zero": zero_model(body)}
+    with Timer() as t:
+        dyna, dyna_report = dyna_model(run_dir, body, splits["sequences"]["train"], e["dyna_latent"], cfg["seed"])
+    models["dyna"] = dyna
+    timings["dyna_fit_s"] = t.s
+    records = None
+    for variant in e["variants"]:
+        path = run_dir / "model.msgpack" if variant == "full" else run_dir / "ablations" / variant / "model.msgpack"
+        if not path.exists() or args.force and variant != "full":
+            if records is None:
+                soft, _ = api.load(run_dir / "soft_ae.msgpack")
+                pose, _ = api.load(run_dir / "pose_ae.msgpack")
+                records = regress.sequence_records(run_dir, splits["sequences"]["train"], body, soft, pose,
+                                                   cfg["regress"]["mirror"])
+            print(f"eval: training ablation '{variant}'", flush=True)
+            with Timer() as t:
+                regress.train_variant(run_dir, cfg, body, VARIANTS[variant], path.parent, force=args.force, records=records)
+            timings[f"{variant}_train_s"] = t.s
+        params, _ = api.load(path)
+        models[variant] = regressor_model(params)
+    with Timer() as t:
+        errors = errors_table(run_dir, body, models, groups)
+    timings["errors_s"] = t.s
+    speed_names = (groups["new_body"] + groups["new_both"] + groups["new_motion"])[: e["speed_sequences"]]
+    with Timer() as t:
+        curves = speed_curves(run_dir, body, {k: v for k, v in models.items() if k != "zero"}, speed_names,
+                              e["beta1"], e["speed_frames"])
+    timings["speed_s"] = t.s
+    full, _ = api.load(run_dir / "model.msgpack")
+    runtime = runtime_profile(full, body, e["runtime_repeats"])
+    runtime["machine"] = f"{platform.processor() or platform.machine()}, {__import__('os').cpu_count()} cores"
+    (run_dir / "figures").mkdir(exist_ok=True)
+    (run_dir / "renders").mkdir(exist_ok=True)
+    plot_speed(curves, run_dir / "figures" / "speed_vs_beta1.png")
+    with Timer() as t:
+        renders = render_clips(full, body, e["render_clips"], e["render_frames"], e["gif_frames"], run_dir / "renders")
+    timings["render_s"] = t.s
+    part = {"errors": errors, "speed_vs_beta1": curves, "speed_sequences": speed_names, "runtime_ms": runtime,
+            "dyna": dyna_report, "groups": {k: len(v) for k, v in groups.items()}, "timings": timings}
+    metrics = update_metrics(run_dir, "eval", part)
+    claims = claims_of(errors, curves)
+    write_report(run_dir, metrics, renders, claims)
+    print("\n".join(["eval:"] + claims))
+    return 0
