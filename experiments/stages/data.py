@@ -1,0 +1,214 @@
+"""data: simulate the 4D soft-tissue dataset (subjects x CMU motions) and write it in the Dyna layout."""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+DEFAULTS = {
+    "data": {
+        # Subjects: beta[0] ~ stature (short bodies look female, tall ones male), beta[1] ~ fat (negative =
+        # heavier); the other components are drawn from N(0, 0.5^2) with the run seed.
+        "train_subjects": [[-1.0, -2.0], [1.0, -1.4], [-0.6, -0.8], [0.8, -0.3], [-1.2, 0.2], [1.2, 0.5],
+                           [-0.3, 0.9], [0.4, 1.3]],
+        "test_subjects": [[-0.8, -2.5], [0.9, -1.0], [-0.4, 0.4], [1.1, 1.6]],
+        "other_beta_std": 0.5,
+        "clips": [],  # clip names (default: every clip of the mocap folder)
+        "mocap": None,  # folder of BVH clips (default: the CMU clips shipped with jsoft)
+        "mirrors": True,  # mirrored clips are motions of their own
+        "held_out_motions": ["09_10", "01_01", "02_04", "07_12"],  # never performed by a training subject
+        "motions_per_train_subject": 0,  # 0: share the training motions out round-robin (Dyna-like scarcity)
+        "all_motions": False,  # true: every training subject performs every training motion
+        "test_body_train_motions": 2,  # training motions each test subject performs (new body, known motion)
+        "test_body_new_motions": 2,  # held-out motions each test subject performs (new body and motion)
+        "new_motion_subjects": 2,  # training subjects that perform each held-out motion (new motion)
+        "max_frames": 480,  # frames per sequence at 60 fps, after burn-in
+        "burn_in": 30,
+        "substeps": 6,
+        "batch": 8,  # sequences simulated together
+        "renders": 3,  # frames rendered for the heaviest and the thinnest subject
+    }
+}
+FPS = 60.0
+
+
+def check_config(cfg: dict) -> str | None:
+    d = cfg["data"]
+    for key in ("train_subjects", "test_subjects"):
+        if not d[key] or any(not isinstance(b, list) or not b or len(b) > 16 for b in d[key]):
+            return f"'data.{key}' must be a non-empty list of beta lists (1 to 16 values each)"
+    for key in ("max_frames", "substeps", "batch"):
+        if d[key] < 1:
+            return f"'data.{key}' = {d[key]} (expected at least 1)"
+    return None
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from experiments.common import add_stage_arguments
+
+    add_stage_arguments(parser)
+    parser.add_argument("--validate", action="store_true", help="also write validation.json and plots")
+
+
+def subject_betas(d: dict, num_betas: int, seed: int) -> dict:
+    """{subject name: beta (B,)}; train subjects 'a00'.., test subjects 'b00'.."""
+    rng = np.random.default_rng(seed)
+    out = {}
+    for prefix, key in (("a", "train_subjects"), ("b", "test_subjects")):
+        for i, given in enumerate(d[key]):
+            beta = (rng.normal(size=num_betas) * d["other_beta_std"]).astype(np.float32)
+            beta[: len(given)] = given
+            out[f"{prefix}{i:02d}"] = beta
+    return out
+
+
+def plan(d: dict, subjects: dict, clips: list[str]) -> dict:
+    """Which subject performs which motion, and the splits. Motion names: clip ids, '-mirror' for mirrors."""
+    motions = clips + ([f"{c}-mirror" for c in clips] if d["mirrors"] else [])
+    held = {m for m in motions if m.split("-")[0] in set(d["held_out_motions"])}
+    train_motions = [m for m in motions if m not in held]
+    held_motions = [m for m in motions if m in held and not m.endswith("-mirror")]
+    train_subj = [s for s in subjects if s.startswith("a")]
+    test_subj = [s for s in subjects if s.startswith("b")]
+    pairs = {"train": [], "test": []}
+    if d["all_motions"]:
+        pairs["train"] = [(s, m) for s in train_subj for m in train_motions]
+    else:
+        per = d["motions_per_train_subject"] or -(-len(train_motions) // len(train_subj))
+        for i, m in enumerate(train_motions):
+            for k in range(max(1, per * len(train_subj) // len(train_motions))):
+                pairs["train"].append((train_subj[(i + k) % len(train_subj)], m))
+    for j, m in enumerate(held_motions):  # new motion, known bodies
+        for k in range(d["new_motion_subjects"]):
+            pairs["test"].append((train_subj[(j * 3 + k) % len(train_subj)], m))
+    plain = [m for m in train_motions if not m.endswith("-mirror")]
+    for j, s in enumerate(test_subj):  # new bodies: known motions, then new motions
+        for k in range(d["test_body_train_motions"]):
+            pairs["test"].append((s, plain[(j * 5 + k * 7) % len(plain)]))
+        for k in range(d["test_body_new_motions"]):
+            if held_motions:
+                pairs["test"].append((s, held_motions[(j + k) % len(held_motions)]))
+    pairs = {k: sorted(set(v)) for k, v in pairs.items()}
+    name = lambda s, m: f"{s}_{m}"  # noqa: E731
+    return {"subjects": {"train": train_subj, "test": test_subj},
+            "sequences": {k: [name(s, m) for s, m in v] for k, v in pairs.items()},
+            "motions": {"train": train_motions, "held_out": sorted(held)}}
+
+
+def motion_of(clip_path, body, beta, mirror: bool, d: dict):
+    """theta, trans of a clip on this body at 60 fps: (burn-in + T, K, 3), (burn-in + T, 3)."""
+    from jsoft.motion import load_bvh, mirror as mirror_motion, resample, retarget
+
+    theta, trans, fps = retarget(load_bvh(clip_path), body, beta)
+    theta, trans = resample(theta, trans, fps, FPS)
+    if mirror:
+        theta, trans = mirror_motion(theta, trans, body, beta)
+    n = d["burn_in"] + d["max_frames"]
+    if len(theta) < d["burn_in"] + 3:  # too short to burn in on its own motion: hold the first pose
+        pad = d["burn_in"] + 3 - len(theta)
+        theta = np.concatenate([np.repeat(theta[:1], pad, 0), theta])
+        trans = np.concatenate([np.repeat(trans[:1], pad, 0), trans])
+    return np.asarray(theta[:n], np.float32), np.asarray(trans[:n], np.float32)
+
+
+def render_subject(body, name, beta, verts, offsets, n: int, out: Path):
+    from jsoft.viz.render import colormap, render, save_png, tile
+
+    mag = np.linalg.norm(offsets, axis=-1) * 1000
+    speed = np.linalg.norm(np.diff(offsets, axis=0), axis=-1).mean(1)
+    picks = sorted(np.argsort(speed)[::-1][: n * 10: 10][:n]) if len(speed) >= n else list(range(len(verts)))
+    faces = np.asarray(body.faces)
+    images, labels = [], []
+    for f in picks:
+        centre = verts[f].mean(0) * np.array([1, 0, 1])
+        for view in ("front", "side"):
+            images.append(render(verts[f] - centre, faces, colors=colormap(mag[f], 0.0, 30.0), view=view, size=(220, 300)))
+            labels.append(f"{name} t={f / FPS:.2f}s")
+    save_png(out, tile(images, cols=2 * len(picks), labels=labels))
+
+
+def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from experiments.common import Timer, clip_files, load_body, mocap_folder, setup, update_metrics
+    from jsoft.data.dyna import write_dyna
+    from jsoft.data.store import write_splits, write_truth
+    from jsoft.files import read_npz, save_npz
+    from jsoft.sim import Job, SimConfig, Simulator
+    from jsoft.sim.regions import fatness
+
+    cfg, run_dir = setup(args, "data")
+    d = cfg["data"]
+    out = run_dir / "data"
+    h5 = out / "dyna.h5"
+    if h5.exists() and (out / "splits.json").exists() and not args.force and not args.validate:
+        print(f"data: {h5} exists (use --force to regenerate)")
+        return 0
+    body = load_body(cfg)
+    files = {p.name.split(".")[0]: p for p in clip_files(mocap_folder(d["mocap"]), d["clips"] or None)}
+    subjects = subject_betas(d, body.num_betas, cfg["seed"])
+    splits = plan(d, subjects, sorted(files))
+    splits["betas"] = {s: b.tolist() for s, b in subjects.items()}
+    splits["fatness"] = {s: float(fatness(body, b)) for s, b in subjects.items()}
+    splits["fps"] = FPS
+    names = splits["sequences"]["train"] + splits["sequences"]["test"]
+    parts = out / "parts"
+    parts.mkdir(parents=True, exist_ok=True)
+    todo = [n for n in names if args.force or not (parts / f"{n}.npz").exists()]
+    config = SimConfig(substeps=d["substeps"], burn_in=d["burn_in"], fps=FPS)
+    sim = Simulator(body, config, batch=d["batch"])
+    jobs, frames_total = [], 0
+    for n in todo:
+        subject, motion = n.split("_", 1)
+        clip, mirrored = motion.split("-")[0], motion.endswith("-mirror")
+        theta, trans = motion_of(files[clip], body, subjects[subject], mirrored, d)
+        jobs.append(Job(n, subjects[subject], theta, trans))
+        frames_total += len(theta) - d["burn_in"]
+    heavy = min(subjects, key=lambda s: subjects[s][1])
+    thin = max(subjects, key=lambda s: subjects[s][1])
+    renders = {}
+    pending: dict[int, list] = {}
+    stats_all = {}
+    with Timer() as t_sim, tqdm(total=frames_total, desc="simulate", unit="frame", disable=None) as bar:
+        for ev in sim.stream(jobs):
+            if hasattr(ev, "vertices"):
+                pending.setdefault(ev.job, []).append(ev)
+                bar.update(len(ev.vertices))
+                continue
+            job = jobs[ev.job]
+            chunks = sorted(pending.pop(ev.job), key=lambda c: c.start)
+            verts = np.concatenate([c.vertices for c in chunks])
+            offs = np.concatenate([c.offsets for c in chunks])
+            b = d["burn_in"]
+            write_truth(run_dir, job.name, job.beta, job.theta[b:], job.trans[b:], offs)
+            save_npz(parts / f"{job.name}.npz", {"vertices": verts}, compressed=False)
+            stats_all[job.name] = ev.stats
+            subject = job.name.split("_", 1)[0]
+            if subject in (heavy, thin) and subject not in renders and job.name.split("_", 1)[1].startswith("09"):
+                (run_dir / "renders").mkdir(exist_ok=True)
+                path = run_dir / "renders" / f"data_{subject}.png"
+                render_subject(body, f"{subject} b1={subjects[subject][1]:+.1f}", job.beta, verts, offs, d["renders"], path)
+                renders[subject] = str(path.relative_to(run_dir))
+    with Timer() as t_write:
+        write_dyna(h5, {n: (lambda n=n: read_npz(parts / f"{n}.npz")["vertices"]) for n in names}, body.faces)
+        write_splits(run_dir, splits)
+    frames = {"train": 0, "test": 0}
+    with __import__("jsoft.data.dyna", fromlist=["DynaFile"]).DynaFile(h5) as f:
+        for k in frames:
+            frames[k] = int(sum(f.num_frames(n) for n in splits["sequences"][k]))
+    summary = {"frames": frames["train"] + frames["test"], "frames_split": frames,
+               "subjects": splits["subjects"], "sequences": splits["sequences"],
+               "simulate_s": t_sim.s, "simulated_frames": frames_total,
+               "frames_per_s": frames_total / max(t_sim.s, 1e-9), "write_s": t_write.s, "renders": renders,
+               "strain_limit_fraction": float(np.mean([s.get("strain_fraction", 0.0) for s in stats_all.values()])) if stats_all else None}
+    if args.validate:
+        from jsoft.sim import validate as sim_validate  # the simulator's own dataset report
+
+        summary["validation"] = sim_validate.validate_dataset(run_dir, body, splits)
+    update_metrics(run_dir, "data", summary)
+    (out / "summary.json").write_text(json.dumps({k: v for k, v in summary.items() if k != "sequences"}, indent=2))
+    print(f"data: {summary['frames']} frames in {len(names)} sequences ({frames_total} simulated in {t_sim.s:.0f} s, "
+          f"{summary['frames_per_s']:.0f} frames/s)")
+    return 0
