@@ -132,29 +132,44 @@ def errors_table(run, body, models: dict, groups: dict) -> list[dict]:
     return rows
 
 
-def speed_curves(run, body, models: dict, names, beta1, frames: int, sim_config=None) -> dict:
-    """Mean vertex speed (mm/s) of the offsets vs beta[1] (other betas 0), per model and for the simulator."""
+def speed_curves(run, body, models: dict, names, beta1, frames: int, batch: int = 8) -> dict:
+    """Mean vertex speed (mm/s) of the offsets vs beta[1] (other betas 0), per model and for the simulator.
+
+    The simulator's own truth comes from simulating each test motion on each shape: all (shape, motion)
+    pairs run as one batched, once-compiled simulation.
+    """
     from jsoft.data.store import read_truth
     from jsoft.metrics import offset_speed_mm_s
-    from jsoft.sim import simulate
+    from jsoft.sim import Job, SimConfig, Simulator
 
-    out = {"beta1": list(beta1), "truth": [], **{m: [] for m in models}}
     burn = 30
-    for b1 in beta1:
+    motions = {}
+    for name in names:
+        t = read_truth(run, name)
+        motions[name] = (t["theta"][:frames], t["trans"][:frames])
+    jobs, keys = [], []
+    for i, b1 in enumerate(beta1):
         beta = np.zeros(body.num_betas, np.float32)
         beta[1] = b1
-        sums = {k: 0.0 for k in out if k != "beta1"}
-        for name in names:
-            t = read_truth(run, name)
-            th, tr = t["theta"][:frames], t["trans"][:frames]
+        for name, (th, tr) in motions.items():
             pad_th = np.concatenate([np.repeat(th[:1], burn, 0), th])
             pad_tr = np.concatenate([np.repeat(tr[:1], burn, 0), tr])
-            sim = simulate(body, beta, pad_th, pad_tr, name=f"{name}@beta1={b1}")
-            sums["truth"] += offset_speed_mm_s(sim.offsets, FPS)
-            for m, fn in models.items():
-                sums[m] += offset_speed_mm_s(fn(th, tr, beta), FPS)
-        for k, v in sums.items():
-            out[k].append(v / len(names))
+            jobs.append(Job(f"{name}@beta1={b1}", beta, pad_th, pad_tr))
+            keys.append((i, name, beta))
+    truth = {}
+    chunks: dict[int, list] = {}
+    for ev in Simulator(body, SimConfig(burn_in=burn), batch=batch).stream(jobs):
+        if hasattr(ev, "offsets"):
+            chunks.setdefault(ev.job, []).append(ev)
+        else:
+            parts = sorted(chunks.pop(ev.job), key=lambda c: c.start)
+            truth[ev.job] = offset_speed_mm_s(np.concatenate([c.offsets for c in parts]), FPS)
+    out = {"beta1": list(beta1), "truth": [], **{m: [] for m in models}}
+    for i in range(len(beta1)):
+        idx = [j for j, k in enumerate(keys) if k[0] == i]
+        out["truth"].append(float(np.mean([truth[j] for j in idx])))
+        for m, fn in models.items():
+            out[m].append(float(np.mean([offset_speed_mm_s(fn(*motions[keys[j][1]], keys[j][2]), FPS) for j in idx])))
     return out
 
 
