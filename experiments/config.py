@@ -59,6 +59,17 @@ def _type_ok(default, value) -> bool:
     return isinstance(value, type(default))
 
 
+def _yaml_hint(default, value) -> str:
+    """YAML 1.1 reads 1e-3 (no dot) as text: say so when a number was clearly meant."""
+    if isinstance(default, float) and isinstance(value, str):
+        try:
+            float(value)
+        except ValueError:
+            return ""
+        return f" (YAML reads {value} as text; write it with a dot, e.g. {float(value):.1e})"
+    return ""
+
+
 def _merge(defaults: dict, given: dict, path: str, where: str) -> dict:
     out = copy.deepcopy(defaults)
     for key, value in given.items():
@@ -74,10 +85,12 @@ def _merge(defaults: dict, given: dict, path: str, where: str) -> dict:
             continue
         if not _type_ok(default, value):
             shown = repr(value) if len(repr(value)) <= 60 else repr(value)[:57] + "..."
-            raise ConfigError(where, f"'{full}' = {shown} is a {type(value).__name__}",
+            raise ConfigError(where, f"'{full}' = {shown} is a {type(value).__name__}{_yaml_hint(default, value)}",
                               f"a {type(default).__name__} like {default!r}" if default is not None else "a plain value")
         if isinstance(value, float) and not math.isfinite(value):
             raise ConfigError(where, f"'{full}' = {value!r}", "a finite number")
+        if isinstance(value, int) and not -2**63 <= value < 2**63:  # YAML integers have no size limit; numpy does
+            raise ConfigError(where, f"'{full}' = {value} is out of range", "an integer that fits in 64 bits")
         out[key] = float(value) if isinstance(default, float) and value is not None else value
     return out
 

@@ -39,6 +39,8 @@ from jsoft.errors import ConfigError, InputError, NumericalError
 LossFn = Callable[[Any, Any, jax.Array], "tuple[jax.Array, dict[str, jax.Array]]"]
 _SCHEDULES = ("constant", "cosine", "linear", "exponential")
 _CKPT_RE = re.compile(r"^step_(\d+)\.msgpack$")
+# What `checkpoint.write_bytes` names its temp file while writing step_N.msgpack (see _remove_stale_temps).
+_TEMP_RE = re.compile(r"^\.step_\d+\.msgpack\..+\.tmp$")
 
 
 class TrainConfig(NamedTuple):
@@ -305,6 +307,38 @@ def load_latest(ckpt_dir: str | os.PathLike) -> tuple[dict, dict, str] | None:
     return None
 
 
+def _remove_stale_temps(ckpt_dir: str | os.PathLike) -> None:
+    """Delete half-written checkpoint temp files left by a run that was killed while saving.
+
+    They are never read (the rename that would publish them never happened) but would pile up in the
+    folder, one per kill. One run per checkpoint folder is the rule, so none can be in use now.
+    """
+    try:
+        names = os.listdir(ckpt_dir)
+    except FileNotFoundError:
+        return
+    for name in names:
+        if _TEMP_RE.match(name):
+            try:
+                os.unlink(os.path.join(ckpt_dir, name))
+            except FileNotFoundError:
+                pass
+
+
+def _discard_checkpoints(ckpt_dir: str | os.PathLike) -> None:
+    """Delete the checkpoints of the run that `resume=False` is redoing.
+
+    Left in place they would outrank the new run's checkpoints (rotation keeps the highest steps, so
+    the new ones would be deleted as soon as written), and a later resume would silently continue the
+    old run, trained on whatever data it had then.
+    """
+    for _, path in list_checkpoints(ckpt_dir):
+        try:
+            os.unlink(path)
+        except FileNotFoundError:
+            pass
+
+
 def _flatten_state(opt_state: Any) -> dict:
     leaves = jax.tree_util.tree_leaves(opt_state)
     return {f"{i:05d}": leaf for i, leaf in enumerate(leaves)}
@@ -334,12 +368,17 @@ def _check_params_match(params: Any, stored: Any, path: str) -> Any:
                          "a checkpoint of the same model configuration")
     out = []
     for (kp, leaf), got in zip(ref, got_leaves):
-        if np.shape(got) != np.shape(leaf) or np.result_type(got) != np.result_type(leaf):
+        if np.shape(got) != np.shape(leaf) or _dtype(got) != _dtype(leaf):
             name = jax.tree_util.keystr(kp)
-            raise InputError(path, f"parameter {name} is {np.result_type(got)}{list(np.shape(got))}",
-                             f"{np.result_type(leaf)}{list(np.shape(leaf))}")
+            raise InputError(path, f"parameter {name} is {_dtype(got)}{list(np.shape(got))}",
+                             f"{_dtype(leaf)}{list(np.shape(leaf))}")
         out.append(jnp.asarray(got))
     return jax.tree_util.tree_unflatten(treedef, out)
+
+
+def _dtype(x: Any) -> np.dtype:
+    # x.dtype, not np.result_type(x): numpy deprecates reading a dtype off an array-like (JAX arrays).
+    return np.dtype(x.dtype) if hasattr(x, "dtype") else np.asarray(x).dtype
 
 
 def _check_resume_config(config: TrainConfig, stored: dict, path: str) -> None:
@@ -443,7 +482,7 @@ def fit(loss_fn: LossFn, params: Any, data: Any, config: TrainConfig = TrainConf
     ckpt_dir: folder of checkpoints (params, optimiser state, step, rng, history) written every
         `config.checkpoint_every` steps, at the end, on KeyboardInterrupt and when stopping early;
         with `resume` the newest one is loaded and training continues from its step (a finished
-        run returns at once).
+        run returns at once); with resume=False the folder's old checkpoints are deleted first.
     validate(params) -> dict of floats, called every `config.validate_every` steps and at the end.
     callback(step, params, record) after every step; returning True stops the run (checkpointed).
     stop_after: stop after this global step (checkpointed), e.g. to split a run in sessions.
@@ -482,6 +521,10 @@ def fit(loss_fn: LossFn, params: Any, data: Any, config: TrainConfig = TrainConf
     history = _History()
     resumed_from = None
     last_ckpt = None
+    if ckpt_dir is not None:
+        _remove_stale_temps(ckpt_dir)
+        if not resume:
+            _discard_checkpoints(ckpt_dir)
     if ckpt_dir is not None and resume:
         found = load_latest(ckpt_dir)
         if found is not None:

@@ -201,6 +201,11 @@ def validate(body: Body, path=None) -> Body:
     for ok, problem, expected in checks:
         if not ok:
             raise InputError(path, problem, expected)
+    # The readers check each stored array, but derived ones (joints = J_regressor @ template) can still
+    # overflow float32 when the stored numbers are huge.
+    for name in ("template", "shapedirs", "posedirs", "weights", "j_template", "j_shapedirs"):
+        _check(path, bool(np.all(np.isfinite(np.asarray(getattr(body, name))))), f"'{name}' holds non-finite values",
+               "finite numbers of a human-sized body in metres")
     sums = np.asarray(body.weights).sum(axis=1)
     _check(path, np.allclose(sums, 1.0, atol=1e-3), f"skinning weights rows sum to {sums.min():.4f}..{sums.max():.4f}", "1")
     for name, n in (("mirror_vertices", v), ("mirror_joints", k)):
@@ -237,8 +242,9 @@ def _from_smpl_dict(d: dict, path, source: str) -> Body:
     _check(path, reg.shape == (k, v), f"J_regressor {reg.shape} vs {k} joints and {v} vertices", f"({k}, {v})")
     weights = _array(path, d, "weights", 2)
     posedirs = _array(path, d, "posedirs", 3) if "posedirs" in d else np.zeros((v, 3, 9 * (k - 1)), np.float32)
-    j_template = (reg @ template.astype(np.float64)).astype(np.float32)
-    j_shapedirs = np.einsum("kv,vcb->kcb", reg, shapedirs.astype(np.float64)).astype(np.float32)
+    with np.errstate(over="ignore", invalid="ignore"):  # overflow -> inf, refused by validate()
+        j_template = (reg @ template.astype(np.float64)).astype(np.float32)
+        j_shapedirs = np.einsum("kv,vcb->kcb", reg, shapedirs.astype(np.float64)).astype(np.float32)
     mirror = None
     if "vert_sym_idxs" in d:
         m = np.asarray(d["vert_sym_idxs"]).astype(np.int32)

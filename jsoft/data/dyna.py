@@ -3,6 +3,17 @@ plus 'faces' (F, 3), as in the licensed `dyna_female.h5` / `dyna_male.h5` (and D
 
 The same reader serves the real files and the simulated data the default pipeline writes, so every
 later stage treats both alike. Vertices are metres; frames are 60 fps (Dyna's capture rate).
+
+    with DynaFile("dyna_female.h5") as f:     # or a folder: every Dyna-layout file in it, merged
+        f.names                                # ['50004_hips', '50004_jiggle_on_toes', ...] sorted
+        f.read("50004_hips")                   # (T, V, 3) float32, one sequence at a time
+
+File names seen in the wild for the same layout (formats.md 2.1) are all accepted, and any other
+`dyna*.h5` / `dyna*.hdf5`: dyna_female.h5, dyna_male.h5, dyna_dataset_f.h5, dyna_dataset_m.h5,
+dyna_female.hdf5, dyna_male.hdf5, dyna_female_zip.h5, dyna_female_small.h5, and our dyna.h5. Missing
+(subject, sequence) pairs are normal (the release lacks several) and are simply absent from `names`.
+A damaged or mismatched file raises `InputError` with one line naming the file (never h5py's
+KeyError / RuntimeError / OSError).
 """
 from __future__ import annotations
 
@@ -12,12 +23,22 @@ from pathlib import Path
 
 import numpy as np
 
-from jsoft.errors import InputError
+from jsoft.errors import InputError, describe
 
 # File names seen in the wild for the same layout; any of them is accepted.
 DYNA_NAMES = ("dyna_female.h5", "dyna_male.h5", "dyna_dataset_f.h5", "dyna_dataset_m.h5", "dyna_female.hdf5",
               "dyna_male.hdf5", "dyna_female_zip.h5", "dyna_female_small.h5", "dyna.h5")
+# A folder is searched for these (the names above and any other dyna*.h5 / dyna*.hdf5).
+DYNA_FILE_PATTERN = re.compile(r"^dyna[\w\-.]*\.(h5|hdf5)$", re.IGNORECASE)
+# The release's subjects and sequence names (formats.md 2.3): female ids first.
+DYNA_FEMALE = ("50004", "50020", "50021", "50022", "50025")
+DYNA_MALE = ("50002", "50007", "50009", "50026", "50027")
+DYNA_SEQUENCES = ("hips", "knees", "light_hopping_stiff", "light_hopping_loose", "jiggle_on_toes", "one_leg_loose",
+                  "shake_arms", "chicken_wings", "punching", "shake_shoulders", "shake_hips", "jumping_jacks",
+                  "one_leg_jump", "running_on_spot")
 _NAME = re.compile(r"^(?P<subject>[^_]+)_(?P<sequence>.+)$")
+# What h5py and the HDF5 library raise on damaged files, depending on where the damage sits.
+_H5_ERRORS = (OSError, KeyError, RuntimeError, ValueError, TypeError, AttributeError, IndexError)
 
 
 def _h5py():
@@ -26,32 +47,89 @@ def _h5py():
     return h5py
 
 
+def split_name(name: str) -> tuple[str, str]:
+    """'50004_jiggle_on_toes' -> ('50004', 'jiggle_on_toes'): the subject is everything before the first '_'."""
+    m = _NAME.match(name)
+    if not m:
+        raise ValueError(f"{name!r} is not '<subject>_<sequence>'")
+    return m["subject"], m["sequence"]
+
+
+def find_dyna_files(folder) -> list[Path]:
+    """The Dyna-layout files of a folder (any accepted name), sorted."""
+    folder = Path(folder)
+    return sorted(p for p in folder.iterdir() if p.is_file() and DYNA_FILE_PATTERN.match(p.name))
+
+
 class DynaFile:
-    """Read-only access to a Dyna-layout file; sequences are read one at a time (memory stays flat).
+    """Read-only access to a Dyna-layout file, or to every such file of a folder merged into one view
+    (the release splits its subjects over a female and a male file); sequences are read one at a time
+    (memory stays flat).
 
         with DynaFile(path) as f:
             f.names             # ['50004_jiggle_on_toes', ...] (sorted; 'faces' excluded)
             f.read(name)        # (T, V, 3) float32 metres
+    Attributes: path (str: the file or folder given), paths (the files), faces (F, 3) int32,
+    num_vertices, subjects, sequences_of(subject), num_frames(name), `name in f`.
     """
 
     def __init__(self, path):
         self.path = os.fspath(path)
-        if not os.path.exists(self.path):
+        p = Path(self.path)
+        if p.is_dir():
+            self.paths = find_dyna_files(p)
+            if not self.paths:
+                raise InputError(self.path, "holds no Dyna-layout file",
+                                 "dyna_female.h5 / dyna_male.h5 (or .hdf5, dyna_dataset_f.h5, ...) or dyna.h5")
+        elif p.exists():
+            self.paths = [p]
+        else:
             raise InputError(self.path, "no such file", "a Dyna-layout .h5 (one dataset per <subject>_<sequence>)")
+        self._files = []
+        self._where: dict[str, int] = {}
+        self.faces = None
+        try:
+            for i, fp in enumerate(self.paths):
+                self._open(i, fp)
+        except BaseException:
+            self.close()
+            raise
+        self.names = sorted(self._where)
+        self.num_vertices = int(self.faces.max()) + 1 if self.faces is not None and self.faces.size else 0
+
+    def _open(self, i: int, fp: Path) -> None:
         h5py = _h5py()
+        where = os.fspath(fp)
         try:
-            self._f = h5py.File(self.path, "r")
-        except (OSError, ValueError) as err:
-            raise InputError(self.path, f"not a readable HDF5 file ({str(err).splitlines()[0]})") from None
-        if "faces" not in self._f:
-            self._f.close()
-            raise InputError(self.path, "no 'faces' dataset", "a Dyna-layout file with 'faces' (F, 3)")
+            f = h5py.File(fp, "r")
+        except _H5_ERRORS as err:
+            raise InputError(where, f"not a readable HDF5 file ({describe(err)})") from None
+        self._files.append(f)
         try:
-            self.faces = np.asarray(self._f["faces"][()], np.int64).astype(np.int32)
-        except (OSError, ValueError, TypeError) as err:
-            self._f.close()
-            raise InputError(self.path, f"'faces' is unreadable ({err})") from None
-        self.names = sorted(k for k in self._f.keys() if k != "faces" and _NAME.match(k))
+            if "faces" not in f:
+                raise InputError(where, "no 'faces' dataset", "a Dyna-layout file with 'faces' (F, 3)")
+            ds = f["faces"]
+            if not isinstance(ds, h5py.Dataset) or ds.ndim != 2 or ds.shape[1] != 3:
+                raise InputError(where, f"'faces' is not an (F, 3) dataset (got {getattr(ds, 'shape', type(ds).__name__)})",
+                                 "faces (F, 3), 0-based vertex ids")
+            faces = np.asarray(ds[()])
+            keys = list(f.keys())
+        except InputError:
+            raise
+        except _H5_ERRORS as err:
+            raise InputError(where, f"damaged HDF5 file ({describe(err)})") from None
+        if not np.issubdtype(faces.dtype, np.number) or (faces.size and (not np.all(np.isfinite(faces)) or faces.min() < 0)):
+            raise InputError(where, "'faces' holds negative, non-finite or non-numeric vertex ids", "0-based vertex ids")
+        faces = faces.astype(np.int64).astype(np.int32)
+        if self.faces is not None and not np.array_equal(faces, self.faces):
+            raise InputError(where, f"its 'faces' differ from those of {self.paths[0]}", "one mesh topology in a folder")
+        self.faces = faces
+        for k in keys:
+            if k == "faces" or not _NAME.match(k):
+                continue
+            if k in self._where:
+                raise InputError(where, f"sequence '{k}' is also in {self.paths[self._where[k]]}", "each sequence in one file")
+            self._where[k] = i
 
     def __enter__(self):
         return self
@@ -60,10 +138,15 @@ class DynaFile:
         self.close()
 
     def close(self):
-        self._f.close()
+        for f in self._files:
+            try:
+                f.close()
+            except Exception:  # noqa: BLE001 - closing a damaged file must not hide the first error
+                pass
+        self._files = []
 
     def __contains__(self, name: str) -> bool:
-        return name in self.names
+        return name in self._where
 
     @property
     def subjects(self) -> list[str]:
@@ -72,24 +155,42 @@ class DynaFile:
     def sequences_of(self, subject: str) -> list[str]:
         return [n for n in self.names if _NAME.match(n)["subject"] == subject]
 
+    def _dataset(self, name: str):
+        if name not in self._where:
+            raise InputError(self.path, f"no sequence '{name}'",
+                             f"one of {len(self.names)} sequences, e.g. {self.names[:3]}")
+        i = self._where[name]
+        where = os.fspath(self.paths[i])
+        h5py = _h5py()
+        try:
+            ds = self._files[i][name]
+        except _H5_ERRORS as err:
+            raise InputError(where, f"sequence '{name}' is unreadable ({describe(err)})") from None
+        if not isinstance(ds, h5py.Dataset):
+            raise InputError(where, f"'{name}' is a {type(ds).__name__}, not a dataset", "a (V, 3, T) dataset")
+        if ds.ndim != 3 or ds.shape[1] != 3:
+            raise InputError(where, f"sequence '{name}' has shape {ds.shape}", "(V, 3, T)")
+        if self.num_vertices and ds.shape[0] < self.num_vertices:
+            raise InputError(where, f"sequence '{name}' has {ds.shape[0]} vertices but 'faces' uses {self.num_vertices}",
+                             "(V, 3, T) with V covering every face")
+        return where, ds
+
     def num_frames(self, name: str) -> int:
-        return int(self._f[name].shape[-1])
+        return int(self._dataset(name)[1].shape[-1])
 
     def read(self, name: str, frames: slice | None = None) -> np.ndarray:
         """(T, V, 3) float32 vertices of sequence `name` (optionally a slice of frames)."""
-        if name not in self.names:
-            raise InputError(self.path, f"no sequence '{name}'", f"one of {len(self.names)} sequences, e.g. {self.names[:3]}")
-        ds = self._f[name]
-        if ds.ndim != 3 or ds.shape[1] != 3:
-            raise InputError(self.path, f"sequence '{name}' has shape {ds.shape}", "(V, 3, T)")
+        where, ds = self._dataset(name)
         try:
             data = ds[()] if frames is None else ds[:, :, frames]
-        except (OSError, ValueError) as err:
-            raise InputError(self.path, f"sequence '{name}' is unreadable ({err})") from None
+        except _H5_ERRORS as err:
+            raise InputError(where, f"sequence '{name}' is unreadable ({describe(err)})") from None
+        if not np.issubdtype(np.asarray(data).dtype, np.number):
+            raise InputError(where, f"sequence '{name}' is not numeric (dtype {np.asarray(data).dtype})", "float vertices")
         v = np.ascontiguousarray(np.transpose(data, (2, 0, 1)), dtype=np.float32)
         if not np.all(np.isfinite(v)):
             bad = int(np.argwhere(~np.isfinite(v).all(axis=(1, 2)))[0, 0])
-            raise InputError(self.path, f"sequence '{name}' has non-finite vertices (first at frame {bad})")
+            raise InputError(where, f"sequence '{name}' has non-finite vertices (first at frame {bad})")
         return v
 
 
@@ -98,9 +199,11 @@ def write_dyna(path, sequences, faces) -> None:
 
     Values may be callables so that a caller can stream sequences from disk one at a time. The file is
     written under a temporary name and renamed when complete: an interrupted write leaves no file.
+    Datasets are gzip-1 compressed with the shuffle filter (readable by h5py and MATLAB's h5read alike).
     """
     h5py = _h5py()
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
         with h5py.File(tmp, "w") as f:
@@ -109,6 +212,8 @@ def write_dyna(path, sequences, faces) -> None:
                 if not _NAME.match(name) or name == "faces":
                     raise ValueError(f"sequence name {name!r} is not '<subject>_<sequence>'")
                 v = np.asarray(verts() if callable(verts) else verts, np.float32)
+                if v.ndim != 3 or v.shape[-1] != 3:
+                    raise ValueError(f"sequence {name!r} has shape {v.shape}, expected (T, V, 3)")
                 f.create_dataset(name, data=np.transpose(v, (1, 2, 0)), chunks=True, compression="gzip",
                                  compression_opts=1, shuffle=True)
         os.replace(tmp, path)

@@ -36,12 +36,12 @@ def load(path, **kwargs):
 
     from jsoft.errors import InputError
 
-    suffix = Path(path).suffix.lower()
-    if suffix == ".bvh":
+    name = Path(path).name.lower()
+    if name.endswith((".bvh", ".bvh.gz")):  # the shipped clips are gzipped
         return load_bvh(path, **kwargs)
-    if suffix == ".npz":
+    if name.endswith(".npz"):
         return load_amass(path, **kwargs)
-    raise InputError(path, f"unknown motion file type {suffix!r}", ".bvh or an AMASS .npz")
+    raise InputError(path, f"unknown motion file type {Path(path).suffix.lower()!r}", ".bvh, .bvh.gz or an AMASS .npz")
 
 
 __all__ = [
