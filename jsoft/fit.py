@@ -46,7 +46,7 @@ from jsoft.body import lbs
 from jsoft.body.geometry import vertex_normals
 from jsoft.body.model import Body
 from jsoft.body.rotations import aa_to_matrix, matrix_to_aa, skew
-from jsoft.errors import InputError
+from jsoft.errors import InputError, NumericalError
 
 # ---------------------------------------------------------------------------------------------------
 # Options and results
@@ -69,9 +69,9 @@ class FitOptions:
                       and every unknown by less than atol mrad / mm in the last accepted step
     weight_tol        skinning weights below this are dropped in the solve only (sparse gathers); the
                       reported residual and offsets always use the exact weights
-    pose_prior        weight (um per mrad) of a pull of each joint toward its start (the previous frame in
-                      "scan"): temporal smoothing that also steadies thin, barely observed joints, at the
-                      price of a bias toward the start (~0.1 deg on the toy body at 10); 0 = off
+    pose_prior        weight (um per mrad) of a pull of every joint toward its start (the previous frame in
+                      "scan"): temporal smoothing, biased toward the start; measured no help against soft
+                      tissue on simulated data (it drags the joints the tissue moves), so 0 = off
     extrapolate       "scan": start each frame from the previous one moved on by this fraction of the last
                       frame-to-frame change (constant-velocity guess; 0 = the previous frame as it is)
     flag_factor       a frame is suspect when its residual exceeds flag_factor x the sequence median ...
@@ -79,7 +79,7 @@ class FitOptions:
     retry             retry suspect frames from other starts before flagging them
     """
 
-    pose_vertices: int = 1024
+    pose_vertices: int = 512
     shape_frames: int = 1
     strategy: str = "scan"
     chunk: int = 64
@@ -108,10 +108,11 @@ class FitResult:
 
     beta (B,), theta (T, K, 3) axis-angle local rotations, trans (T, 3) metres, offsets (T, V, 3) metres
     (rest-space Delta of Eq. 3; zeros on frames whose mesh is not finite), residual_mm (T,) mean vertex
-    distance |S - M(beta, theta)| in mm (NaN where the mesh is not finite), converged (T,) bool (the LM
-    solve reported success), steps (T,) int LM steps, retried (T,) bool, flagged (T,) bool (still failing
-    after the retries: do not train on these frames), shape_steps, shape_converged, timing (seconds) and
-    the options used.
+    distance |S - M(beta, theta)| in mm (NaN where the mesh is not finite), status (T,) int32 per frame
+    (CONVERGED 0; MAX_STEPS 1: LM stopped at max_steps, accepted when the residual is normal; FAILED 2),
+    steps (T,) int LM steps (retries included), retried (T,) bool, flagged (T,) bool (still failing after
+    the retries, or no finite mesh: do not train on these frames), shape_steps, shape_status, timing
+    (seconds) and the options used.
     """
 
     beta: np.ndarray
@@ -119,12 +120,12 @@ class FitResult:
     trans: np.ndarray
     offsets: np.ndarray
     residual_mm: np.ndarray
-    converged: np.ndarray
+    status: np.ndarray
     steps: np.ndarray
     retried: np.ndarray
     flagged: np.ndarray
     shape_steps: int
-    shape_converged: bool
+    shape_status: int
     timing: dict
     options: FitOptions
 
@@ -132,10 +133,14 @@ class FitResult:
     def failed_frames(self) -> int:
         return int(self.flagged.sum())
 
+    @property
+    def converged(self) -> np.ndarray:
+        return self.status == CONVERGED
+
     def arrays(self) -> dict:
         """The per-sequence arrays as a flat dict (what the fit stage stores)."""
         return {k: getattr(self, k) for k in
-                ("beta", "theta", "trans", "offsets", "residual_mm", "converged", "steps", "retried", "flagged")}
+                ("beta", "theta", "trans", "offsets", "residual_mm", "status", "steps", "retried", "flagged")}
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -347,20 +352,18 @@ def _posed_res_jvp(primals, tangents):
 def _pose_residual(y, args):
     """LM residual of the per-frame pose solve: ((N, 3) um data term, (K, 3) prior term).
 
-    args = (rig, rest, joints, rot0, trans0, target um, prior). The optional prior, prior * delta (um per
-    mrad), ties each joint to its start (the previous frame): it costs a well-observed joint little and
-    steadies the nearly unobservable directions (the twist of a thin finger or toe, seen by a handful of
-    vertices), but biases every joint toward the start, so it is off by default.
+    args = (rig, rest, joints, rot0, trans0, target um, prior). The prior term, prior * delta (um per
+    mrad), ties each joint to its start (the previous frame); FitOptions.pose_prior.
     """
     rig, rest, joints, rot0, trans0, target, prior = args
-    return (_posed_res(y, rig, rest, joints, rot0, trans0) - target) * rig.vweight[:, None], prior * y[0]
+    return (_posed_res(y, rig, rest, joints, rot0, trans0) - target) * rig.vweight[:, None], jnp.asarray(prior)[..., None] * y[0]
 
 
 def _pose_residual_autodiff(y, args):
     """The same residual without the custom JVP (the reference the analytic Jacobian is tested against)."""
     rig, rest, joints, rot0, trans0, target, prior = args
     rot, trans = _apply_delta(rot0, trans0, y)
-    return (_posed_points(rig, rest, joints, rot, trans)[0] * RES - target) * rig.vweight[:, None], prior * y[0]
+    return (_posed_points(rig, rest, joints, rot, trans)[0] * RES - target) * rig.vweight[:, None], jnp.asarray(prior)[..., None] * y[0]
 
 
 def _shape_residual(y, args):
@@ -478,8 +481,20 @@ def kabsch_start(rig: Rig, beta, target):
 # Jitted drivers (one compile per body structure, subset size and chunk length)
 
 
+CONVERGED, MAX_STEPS, FAILED = 0, 1, 2  # per-frame solver status codes
+
+
+def _status(result):
+    """optimistix RESULTS -> CONVERGED, MAX_STEPS (stopped at max_steps: on soft-tissue data LM can crawl
+    along a nearly flat valley, e.g. the two short neck bones trading angle, while the vertices no longer
+    move) or FAILED (anything else), int32."""
+    # optimistix reports its own step limit as nonlinear_max_steps_reached (max_steps_reached is lineax's).
+    at_limit = (result == optx.RESULTS.nonlinear_max_steps_reached) | (result == optx.RESULTS.max_steps_reached)
+    return jnp.where(result == optx.RESULTS.successful, CONVERGED, jnp.where(at_limit, MAX_STEPS, FAILED)).astype(jnp.int32)
+
+
 def _one_pose(rig, rest, joints, rot0, trans0, target, prior, solver, max_steps):
-    """One frame's LM pose solve, target (N, 3) metres -> (rot, trans, success, steps).
+    """One frame's LM pose solve, target (N, 3) metres -> (rot, trans, status, steps), status as `_status`.
 
     The frame is moved to its centroid first: float32 residuals of a mesh 3 m from the origin carry
     ~0.25 um of rounding, which is where LM's ratio test starts rejecting good steps. Never returns a
@@ -491,14 +506,14 @@ def _one_pose(rig, rest, joints, rot0, trans0, target, prior, solver, max_steps)
     args = (rig, rest, joints, rot0, trans0 - c, (target - c) * RES, prior)
     sol = optx.least_squares(_pose_residual, solver, y0, args=args, max_steps=max_steps, throw=False)
     rot, trans = _apply_delta(rot0, trans0, sol.value)
-    return rot, trans, sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
+    return rot, trans, _status(sol.result), sol.stats["num_steps"]
 
 
 @partial(jax.jit, static_argnames=("max_steps", "atol", "rtol", "vectorize"))
 def solve_poses(rig: Rig, beta, rot0, trans0, targets, prior=0.0, *, max_steps=30, atol=1.0, rtol=1e-2,
                 vectorize=False):
     """Independent pose solves of F frames: rot0 (F, K, 3, 3), trans0 (F, 3), targets (F, N, 3) m
-    -> (rot (F, K, 3, 3), trans (F, 3), success (F,), steps (F,)).
+    -> (rot (F, K, 3, 3), trans (F, 3), status (F,), steps (F,)).
 
     vectorize=False runs the frames one after another (lax.map); True vmaps them, which is slower on CPU:
     a vmapped LM loop runs every frame for as many steps as the slowest one and evaluates both branches
@@ -531,7 +546,8 @@ def solve_poses_scan(rig: Rig, beta, start, targets, valid, prior=0.0, extrapola
     same twice at the start of a sequence). Each frame starts from their constant-velocity extrapolation
     (scaled by `extrapolate`; 0 = the previous frame itself). targets (F, N, 3) m; valid (F,) bool:
     frames whose mesh is not finite are not used and leave the warm start alone, and neither does a solve
-    that came out non-finite. Returns (per-frame (rot, trans, success, steps), the final start).
+    that came out non-finite. Returns (per-frame (rot, trans, status, steps), the final start); frames
+    without a mesh get status FAILED and 0 steps.
     """
     rest, joints = _rest(rig, beta)
     solver = _solver(atol, rtol)
@@ -541,10 +557,10 @@ def solve_poses_scan(rig: Rig, beta, start, targets, valid, prior=0.0, extrapola
         r1, t1, r2, t2 = carry
         r0, t0 = _extrapolate(r1, t1, r2, t2, extrapolate)
         safe = jnp.where(ok, target, 0.0)
-        rot, trans, success, steps = _one_pose(rig, rest, joints, r0, t0, safe, prior, solver, max_steps)
+        rot, trans, status, steps = _one_pose(rig, rest, joints, r0, t0, safe, prior, solver, max_steps)
         good = ok & jnp.all(jnp.isfinite(rot)) & jnp.all(jnp.isfinite(trans))
         new = (jnp.where(good, rot, r1), jnp.where(good, trans, t1), jnp.where(good, r1, r2), jnp.where(good, t1, t2))
-        return new, (rot, trans, success & ok, jnp.where(ok, steps, 0))
+        return new, (rot, trans, jnp.where(ok, status, FAILED), jnp.where(ok, steps, 0))
 
     last, out = jax.lax.scan(step, start, (targets, valid))
     return out, last
@@ -559,7 +575,7 @@ def kabsch_starts(rig: Rig, beta, targets):
 @partial(jax.jit, static_argnames=("max_steps", "atol", "rtol"))
 def solve_shape(rig: Rig, rot0, trans0, targets, *, max_steps=100, atol=1.0, rtol=1e-2):
     """Joint LM over beta and F frames' poses: rot0 (F, K, 3, 3), trans0 (F, 3), targets (F, N, 3) m
-    -> (beta (B,), rot (F, K, 3, 3), trans (F, 3), success, steps)."""
+    -> (beta (B,), rot (F, K, 3, 3), trans (F, 3), status, steps)."""
     f, k = rot0.shape[:2]
     dt = rot0.dtype
     c = jnp.mean(targets, 1)  # each frame at its centroid (float32 rounding, see _one_pose)
@@ -568,17 +584,17 @@ def solve_shape(rig: Rig, rot0, trans0, targets, *, max_steps=100, atol=1.0, rto
                              args=(rig, rot0, trans0 - c, (targets - c[:, None]) * RES), max_steps=max_steps, throw=False)
     beta, delta, dtrans = sol.value
     rot, trans = jax.vmap(lambda r, t, d, e: _apply_delta(r, t, (d, e)))(rot0, trans0, delta, dtrans)
-    return beta, rot, trans, sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
+    return beta, rot, trans, _status(sol.result), sol.stats["num_steps"]
 
 
 @partial(jax.jit, static_argnames=("max_steps", "atol", "rtol"))
 def solve_beta(rig: Rig, beta0, rot, trans, targets, *, max_steps=100, atol=1.0, rtol=1e-2):
     """LM over beta alone with F poses fixed: rot (F, K, 3, 3), trans (F, 3), targets (F, N, 3) m
-    -> (beta, success, steps). Each frame is moved to its centroid first (float32 rounding)."""
+    -> (beta, status, steps). Each frame is moved to its centroid first (float32 rounding)."""
     c = jnp.mean(targets, 1)
     sol = optx.least_squares(_beta_residual, _solver(atol, rtol), beta0,
                              args=(rig, rot, trans - c, (targets - c[:, None]) * RES), max_steps=max_steps, throw=False)
-    return sol.value, sol.result == optx.RESULTS.successful, sol.stats["num_steps"]
+    return sol.value, _status(sol.result), sol.stats["num_steps"]
 
 
 @jax.jit
@@ -663,36 +679,37 @@ def fit_sequence(body: Body, meshes, *, beta=None, options: FitOptions | None = 
         raise InputError(name, "no frame has finite vertex positions")
     targets = meshes[:, vertices]
 
+    prior = jnp.float32(opt.pose_prior)
+
     # Shape (and pose) on the first frame(s) with finite meshes, evenly spread.
     good_ids = np.flatnonzero(finite)
     pick = good_ids[np.unique(np.linspace(0, len(good_ids) - 1, min(opt.shape_frames, len(good_ids))).round().astype(int))]
     beta0 = jnp.zeros((body.num_betas,), jnp.float32) if beta is None else jnp.asarray(beta, jnp.float32)
     tgt_s = jnp.asarray(targets[pick])
     rot_s, trans_s = kabsch_starts(rig, beta0, tgt_s)
+    shape_status, shape_steps = CONVERGED, 0
     if beta is None:
         # Beta and pose jointly on the first frame (the paper's choice) ...
-        beta_fit, r1, t1, shape_ok, shape_steps = solve_shape(
-            rig, rot_s[:1], trans_s[:1], tgt_s[:1], max_steps=opt.shape_max_steps, **kw)
-        shape_ok, shape_steps = bool(shape_ok), int(shape_steps)
+        beta_fit, r1, t1, st, n = solve_shape(rig, rot_s[:1], trans_s[:1], tgt_s[:1], max_steps=opt.shape_max_steps, **kw)
+        shape_status, shape_steps = int(st), int(n)
         rot_s, trans_s = rot_s.at[0].set(r1[0]), trans_s.at[0].set(t1[0])
         # ... then, with several shape frames, alternate poses of all of them and beta over all of them:
-        # soft tissue that is frozen into one frame then averages out of beta.
-        if len(pick) > 1:
-            for _ in range(opt.shape_rounds):
-                rot_s, trans_s, _, n = solve_poses(rig, beta_fit, rot_s, trans_s, tgt_s, opt.pose_prior,
-                                                   max_steps=opt.max_steps, **kw)
-                beta_fit, ok_b, n_b = solve_beta(rig, beta_fit, rot_s, trans_s, tgt_s,
-                                                 max_steps=opt.shape_max_steps, **kw)
-                shape_ok, shape_steps = shape_ok and bool(ok_b), shape_steps + int(n_b)
+        # soft tissue frozen into any one frame then averages out of beta.
+        for _ in range(opt.shape_rounds if len(pick) > 1 else 0):
+            rot_s, trans_s, _, _ = solve_poses(rig, beta_fit, rot_s, trans_s, tgt_s, prior, max_steps=opt.max_steps, **kw)
+            beta_fit, st, n = solve_beta(rig, beta_fit, rot_s, trans_s, tgt_s, max_steps=opt.shape_max_steps, **kw)
+            shape_status, shape_steps = max(shape_status, int(st)), shape_steps + int(n)
     else:
-        beta_fit, shape_ok, shape_steps = beta0, True, 0
+        beta_fit = beta0
+    if not np.all(np.isfinite(np.asarray(beta_fit))):
+        raise NumericalError(f"{name or 'fit'}: the shape solve returned a non-finite beta (frames {pick.tolist()})")
     t_shape = time.perf_counter()
 
     # Pose per frame.
     k = body.num_joints
     rot = np.zeros((n_frames, k, 3, 3), np.float32)
     trans = np.zeros((n_frames, 3), np.float32)
-    success = np.zeros(n_frames, bool)
+    status = np.full(n_frames, FAILED, np.int32)
     steps = np.zeros(n_frames, np.int32)
     start = (rot_s[0], trans_s[0], rot_s[0], trans_s[0])  # scan: last two good solutions
     chunk = min(opt.chunk, n_frames)
@@ -700,7 +717,7 @@ def fit_sequence(body: Body, meshes, *, beta=None, options: FitOptions | None = 
         tgt = jnp.asarray(_pad(targets[a:b], chunk))
         ok = jnp.asarray(_pad(finite[a:b], chunk))
         if opt.strategy == "scan":
-            out, start = solve_poses_scan(rig, beta_fit, start, tgt, ok, opt.pose_prior, opt.extrapolate,
+            out, start = solve_poses_scan(rig, beta_fit, start, tgt, ok, prior, opt.extrapolate,
                                           max_steps=opt.max_steps, **kw)
         else:
             if opt.strategy == "kabsch":
@@ -708,10 +725,10 @@ def fit_sequence(body: Body, meshes, *, beta=None, options: FitOptions | None = 
             else:  # "chunk": every frame of the chunk starts from the previous chunk's last good frame
                 r0 = jnp.broadcast_to(start[0], (chunk,) + start[0].shape)
                 t0 = jnp.broadcast_to(start[1], (chunk, 3))
-            out = solve_poses(rig, beta_fit, r0, t0, jnp.where(ok[:, None, None], tgt, 0.0), opt.pose_prior,
+            out = solve_poses(rig, beta_fit, r0, t0, jnp.where(ok[:, None, None], tgt, 0.0), prior,
                               max_steps=opt.max_steps, vectorize=opt.strategy == "chunk", **kw)
-        r, t, s, n = (np.asarray(o)[: b - a] for o in out)
-        rot[a:b], trans[a:b], success[a:b], steps[a:b] = r, t, s & finite[a:b], n
+        r, t, st, n = (np.asarray(o)[: b - a] for o in out)
+        rot[a:b], trans[a:b], status[a:b], steps[a:b] = r, t, np.where(finite[a:b], st, FAILED), n
         if opt.strategy != "scan":
             good = np.flatnonzero(finite[a:b] & np.isfinite(r).all(axis=(1, 2, 3)) & np.isfinite(t).all(1))
             if len(good):
@@ -723,12 +740,12 @@ def fit_sequence(body: Body, meshes, *, beta=None, options: FitOptions | None = 
     theta = np.array(matrix_to_aa(jnp.asarray(rot)))
     residual, offsets = _outputs(body, beta_fit, theta, trans, meshes, chunk)
     retried = np.zeros(n_frames, bool)
-    suspect = _suspects(residual, success, finite, opt)
+    suspect = _suspects(residual, status, finite, opt)
     if opt.retry and suspect.any():
         retried = suspect.copy()
-        _retry(body, rig, beta_fit, vertices, meshes, targets, finite, suspect, rot, theta, trans, residual,
-               offsets, success, steps, opt, chunk)
-        suspect = _suspects(residual, success, finite, opt)
+        _retry(body, rig, beta_fit, meshes, targets, suspect, rot, theta, trans, residual, offsets, status, steps,
+               prior, opt)
+        suspect = _suspects(residual, status, finite, opt)
     # Frames with no usable mesh: the pose of the nearest good frame, zero offsets, NaN residual, flagged.
     theta, trans = _fill_missing(theta, trans, finite)
     offsets[~finite] = 0.0
@@ -736,8 +753,8 @@ def fit_sequence(body: Body, meshes, *, beta=None, options: FitOptions | None = 
     t_end = time.perf_counter()
     return FitResult(
         beta=np.asarray(beta_fit), theta=theta.astype(np.float32), trans=trans.astype(np.float32),
-        offsets=offsets.astype(np.float32), residual_mm=residual.astype(np.float32), converged=success,
-        steps=steps, retried=retried, flagged=suspect | ~finite, shape_steps=shape_steps, shape_converged=shape_ok,
+        offsets=offsets.astype(np.float32), residual_mm=residual.astype(np.float32), status=status,
+        steps=steps, retried=retried, flagged=suspect | ~finite, shape_steps=shape_steps, shape_status=shape_status,
         timing={"shape_s": t_shape - t_start, "pose_s": t_pose - t_shape, "check_s": t_end - t_pose,
                 "total_s": t_end - t_start},
         options=opt,
@@ -756,40 +773,39 @@ def _outputs(body, beta, theta, trans, meshes, chunk):
     return res, off
 
 
-def _suspects(residual, success, finite, opt: FitOptions) -> np.ndarray:
-    """Frames to distrust: the solve failed, the residual is not finite, or it is far above the median."""
+def _suspects(residual, status, finite, opt: FitOptions) -> np.ndarray:
+    """Frames to distrust: the solve failed (not merely stopped at max_steps), the residual is not finite,
+    or it is far above the sequence median."""
     ok = finite & np.isfinite(residual)
     med = float(np.median(residual[ok])) if ok.any() else 0.0
     far = residual > max(opt.flag_factor * med, med + opt.flag_floor_mm)
-    return finite & (~success | ~np.isfinite(residual) | far)
+    return finite & ((status == FAILED) | ~np.isfinite(residual) | far)
 
 
-def _retry(body, rig, beta, vertices, meshes, targets, finite, suspect, rot, theta, trans, residual, offsets,
-           success, steps, opt, chunk):
+def _retry(body, rig, beta, meshes, targets, suspect, rot, theta, trans, residual, offsets, status, steps, prior,
+           opt: FitOptions, chunk: int = 8):
     """Re-solve suspect frames from three other starts (their own closed-form start, the frame two back,
-    the rest pose aligned by a whole-mesh Kabsch fit) and keep the best finite result. In place."""
+    the rest pose aligned by the root's Kabsch fit) and keep the best finite result. Updates in place.
+    Few frames fail, so the calls are small and run the frames one after another."""
     ids = np.flatnonzero(suspect)
     kw = dict(max_steps=opt.max_steps, atol=opt.atol, rtol=opt.rtol)
-    chunk = min(chunk, 8)  # few frames fail: small calls, frames one after another (lax.map)
-    tgt = jnp.asarray(targets[ids])
-    r_k, t_k = kabsch_starts(rig, beta, tgt)
+    r_k, t_k = (np.asarray(x) for x in kabsch_starts(rig, beta, jnp.asarray(targets[ids])))
     back = np.maximum(ids - 2, 0)
-    rest_rot = np.broadcast_to(np.eye(3, dtype=np.float32), rot[ids].shape).copy()
-    rest_rot[:, 0] = np.asarray(r_k)[:, 0]
-    starts = [(np.asarray(r_k), np.asarray(t_k)), (rot[back], trans[back]), (rest_rot, np.asarray(t_k))]
-    for r0, t0 in starts:
+    rest_rot = np.broadcast_to(np.eye(3, dtype=np.float32), r_k.shape).copy()
+    rest_rot[:, 0] = r_k[:, 0]
+    for r0, t0 in [(r_k, t_k), (rot[back], trans[back]), (rest_rot, t_k)]:
         for a, b in _chunks(len(ids), chunk):
             sel = ids[a:b]
-            r, t, s, n = (np.asarray(o)[: b - a] for o in solve_poses(
+            r, t, st, n = (np.asarray(o)[: b - a] for o in solve_poses(
                 rig, beta, jnp.asarray(_pad(r0[a:b], chunk)), jnp.asarray(_pad(t0[a:b], chunk)),
-                jnp.asarray(_pad(targets[sel], chunk)), opt.pose_prior, **kw))
+                jnp.asarray(_pad(targets[sel], chunk)), prior, **kw))
             th = np.asarray(matrix_to_aa(jnp.asarray(r)))
             res, off = _outputs(body, beta, th, t, meshes[sel], chunk)
+            steps[sel] += n
             better = np.isfinite(res) & (~np.isfinite(residual[sel]) | (res < residual[sel]))
             for i in np.flatnonzero(better):
                 f = sel[i]
-                rot[f], theta[f], trans[f], residual[f], offsets[f] = r[i], th[i], t[i], res[i], off[i]
-                success[f], steps[f] = s[i], steps[f] + n[i]
+                rot[f], theta[f], trans[f], residual[f], offsets[f], status[f] = r[i], th[i], t[i], res[i], off[i], st[i]
 
 
 def _fill_missing(theta, trans, finite):

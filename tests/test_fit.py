@@ -34,7 +34,7 @@ def test_recovers_known_shape_and_pose(body, seq):
     np.testing.assert_allclose(res.beta, seq["beta"], atol=2e-3)
     assert _angle_deg(res.theta, seq["theta"]).max() < 0.1
     np.testing.assert_allclose(res.trans, seq["trans"], atol=1e-5)
-    assert res.converged.all() and not res.flagged.any() and res.failed_frames == 0
+    assert (res.status == fit.CONVERGED).all() and not res.flagged.any() and res.failed_frames == 0
     assert res.theta.shape == (T, body.num_joints, 3) and res.offsets.shape == (T, body.num_vertices, 3)
     assert np.abs(res.offsets).max() < 1e-4  # no soft tissue in these meshes
 

@@ -12,7 +12,7 @@ DEFAULTS = {
         # Subjects: beta[0] ~ stature (short bodies look female, tall ones male), beta[1] ~ fat (negative =
         # heavier); the other components are drawn from N(0, 0.5^2) with the run seed.
         "train_subjects": [[-1.0, -2.0], [1.0, -1.4], [-0.6, -0.8], [0.8, -0.3], [-1.2, 0.2], [1.2, 0.5],
-                           [-0.3, 0.9], [0.4, 1.3]],
+                           [-0.3, 0.9], [0.4, 2.5]],
         "test_subjects": [[-0.8, -2.5], [0.9, -1.0], [-0.4, 0.4], [1.1, 1.6]],
         "other_beta_std": 0.5,
         "clips": [],  # clip names (default: every clip of the mocap folder)
@@ -91,25 +91,24 @@ def plan(d: dict, subjects: dict, clips: list[str]) -> dict:
             if held_motions:
                 pairs["test"].append((s, held_motions[(j + k) % len(held_motions)]))
     pairs = {k: sorted(set(v)) for k, v in pairs.items()}
-    name = lambda s, m: f"{s}_{m}"  # noqa: E731
+    name = lambda s, m: f"{s}_{m}"
     return {"subjects": {"train": train_subj, "test": test_subj},
             "sequences": {k: [name(s, m) for s, m in v] for k, v in pairs.items()},
             "motions": {"train": train_motions, "held_out": sorted(held)}}
 
 
 def motion_of(clip_path, body, beta, mirror: bool, d: dict):
-    """theta, trans of a clip on this body at 60 fps: (burn-in + T, K, 3), (burn-in + T, 3)."""
-    from jsoft.motion import load_bvh, mirror as mirror_motion, resample, retarget
+    """theta, trans of a clip retargeted onto this body (at its shape) at 60 fps: (T, K, 3), (T, 3),
+    T <= max_frames. The simulator adds its own burn-in before frame 0 (a point reflection of the motion),
+    so every frame of a clip is kept, even for the 1 s running clips."""
+    from jsoft.motion import load_bvh, resample, retarget
+    from jsoft.motion import mirror as mirror_motion
 
     theta, trans, fps = retarget(load_bvh(clip_path), body, beta)
     theta, trans = resample(theta, trans, fps, FPS)
     if mirror:
         theta, trans = mirror_motion(theta, trans, body, beta)
-    n = d["burn_in"] + d["max_frames"]
-    if len(theta) < d["burn_in"] + 3:  # too short to burn in on its own motion: hold the first pose
-        pad = d["burn_in"] + 3 - len(theta)
-        theta = np.concatenate([np.repeat(theta[:1], pad, 0), theta])
-        trans = np.concatenate([np.repeat(trans[:1], pad, 0), trans])
+    n = d["max_frames"]
     return np.asarray(theta[:n], np.float32), np.asarray(trans[:n], np.float32)
 
 
@@ -129,43 +128,104 @@ def render_subject(body, name, beta, verts, offsets, n: int, out: Path):
     save_png(out, tile(images, cols=2 * len(picks), labels=labels))
 
 
-def run(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
+def _complete(h5: Path, names: list[str]) -> bool:
+    """Whether the Dyna-layout file exists and holds every planned sequence."""
+    from jsoft.data.dyna import DynaFile
+    from jsoft.errors import InputError
 
-    from experiments.common import Timer, clip_files, load_body, mocap_folder, setup, update_metrics
-    from jsoft.data.dyna import write_dyna
-    from jsoft.data.store import write_splits, write_truth
-    from jsoft.files import read_npz, save_npz
-    from jsoft.sim import Job, SimConfig, Simulator
-    from jsoft.sim.regions import fatness
+    if not h5.exists():
+        return False
+    try:
+        with DynaFile(h5) as f:
+            return set(names) <= set(f.names)
+    except InputError:
+        return False
+
+
+def run(args: argparse.Namespace) -> int:
+    from experiments.common import (
+        Timer,
+        clip_files,
+        load_body,
+        mocap_folder,
+        setup,
+        update_metrics,
+    )
+    from jsoft.data.store import read_splits
+    from jsoft.sim import SimConfig
+    from jsoft.sim.regions import breast_prominence, breast_score, fatness, paint
 
     cfg, run_dir = setup(args, "data")
     d = cfg["data"]
     out = run_dir / "data"
     h5 = out / "dyna.h5"
-    if h5.exists() and (out / "splits.json").exists() and not args.force and not args.validate:
-        print(f"data: {h5} exists (use --force to regenerate)")
-        return 0
     body = load_body(cfg)
     files = {p.name.split(".")[0]: p for p in clip_files(mocap_folder(d["mocap"]), d["clips"] or None)}
     subjects = subject_betas(d, body.num_betas, cfg["seed"])
     splits = plan(d, subjects, sorted(files))
+    regions = paint(body)
     splits["betas"] = {s: b.tolist() for s, b in subjects.items()}
     splits["fatness"] = {s: float(fatness(body, b)) for s, b in subjects.items()}
+    splits["breast_score"] = {s: float(breast_score(breast_prominence(body, b, regions))) for s, b in subjects.items()}
     splits["fps"] = FPS
     names = splits["sequences"]["train"] + splits["sequences"]["test"]
+    config = SimConfig(substeps=d["substeps"], burn_in=d["burn_in"], fps=FPS)
+    done_before = _complete(h5, names) and (out / "splits.json").exists() and not args.force
+    if done_before and read_splits(run_dir).get("sequences") != splits["sequences"]:
+        from jsoft.errors import ConfigError
+
+        raise ConfigError(args.config, f"{out} holds a dataset made with another plan of subjects and motions",
+                          "the same data settings, or --force to regenerate it")
+    summary = {}
+    if done_before:
+        print(f"data: {h5} is complete (use --force to regenerate)")
+        if not args.validate:
+            return 0
+        from experiments.common import read_metrics
+
+        summary = dict(read_metrics(run_dir).get("data", {}))
+    else:
+        summary = _simulate(args, cfg, run_dir, body, files, subjects, splits, names, config, regions)
+    if args.validate:
+        from jsoft.sim import (
+            validate as sim_validate,  # the simulator's own dataset report
+        )
+
+        with Timer() as t_val:
+            summary["validation"] = sim_validate.validate_dataset(run_dir, body, splits, config=config)
+        summary["validate_s"] = t_val.s
+        print(f"data: validation in {t_val.s:.0f} s -> {out / 'validation.json'}; "
+              f"fat ratio {summary['validation']['fat_ratio']:.1f}, linearity residual "
+              f"{summary['validation']['linearity_residual']:.2f}, all targets met: {summary['validation']['all_ok']}")
+    update_metrics(run_dir, "data", summary)
+    return 0
+
+
+def _simulate(args, cfg, run_dir, body, files, subjects, splits, names, config, regions) -> dict:
+    """Simulate the sequences that are not on disk yet, then assemble dyna.h5 (streamed, atomic)."""
+    from tqdm import tqdm
+
+    from experiments.common import Timer
+    from jsoft.data.dyna import DynaFile, write_dyna
+    from jsoft.data.store import write_splits, write_truth
+    from jsoft.files import read_npz, save_npz
+    from jsoft.sim import Chunk, Job, Simulator
+
+    d = cfg["data"]
+    out = run_dir / "data"
+    h5 = out / "dyna.h5"
     parts = out / "parts"
     parts.mkdir(parents=True, exist_ok=True)
+    # A part is written (atomically) after its truth file, so an existing part means a finished sequence.
     todo = [n for n in names if args.force or not (parts / f"{n}.npz").exists()]
-    config = SimConfig(substeps=d["substeps"], burn_in=d["burn_in"], fps=FPS)
-    sim = Simulator(body, config, batch=d["batch"])
+    sim = Simulator(body, config, batch=d["batch"], regions=regions)
     jobs, frames_total = [], 0
     for n in todo:
         subject, motion = n.split("_", 1)
         clip, mirrored = motion.split("-")[0], motion.endswith("-mirror")
         theta, trans = motion_of(files[clip], body, subjects[subject], mirrored, d)
         jobs.append(Job(n, subjects[subject], theta, trans))
-        frames_total += len(theta) - d["burn_in"]
+        frames_total += len(theta)
     heavy = min(subjects, key=lambda s: subjects[s][1])
     thin = max(subjects, key=lambda s: subjects[s][1])
     renders = {}
@@ -173,7 +233,7 @@ def run(args: argparse.Namespace) -> int:
     stats_all = {}
     with Timer() as t_sim, tqdm(total=frames_total, desc="simulate", unit="frame", disable=None) as bar:
         for ev in sim.stream(jobs):
-            if hasattr(ev, "vertices"):
+            if isinstance(ev, Chunk):
                 pending.setdefault(ev.job, []).append(ev)
                 bar.update(len(ev.vertices))
                 continue
@@ -181,8 +241,9 @@ def run(args: argparse.Namespace) -> int:
             chunks = sorted(pending.pop(ev.job), key=lambda c: c.start)
             verts = np.concatenate([c.vertices for c in chunks])
             offs = np.concatenate([c.offsets for c in chunks])
-            b = d["burn_in"]
-            write_truth(run_dir, job.name, job.beta, job.theta[b:], job.trans[b:], offs)
+            write_truth(run_dir, job.name, job.beta, job.theta, job.trans, offs,
+                        strain_limit_fraction=ev.stats["strain_limit_fraction"],
+                        contact_fraction=ev.stats["contact_fraction"])
             save_npz(parts / f"{job.name}.npz", {"vertices": verts}, compressed=False)
             stats_all[job.name] = ev.stats
             subject = job.name.split("_", 1)[0]
@@ -194,21 +255,19 @@ def run(args: argparse.Namespace) -> int:
     with Timer() as t_write:
         write_dyna(h5, {n: (lambda n=n: read_npz(parts / f"{n}.npz")["vertices"]) for n in names}, body.faces)
         write_splits(run_dir, splits)
+    for n in names:  # dyna.h5 now holds them: the parts were only there to resume an interrupted run
+        (parts / f"{n}.npz").unlink(missing_ok=True)
     frames = {"train": 0, "test": 0}
-    with __import__("jsoft.data.dyna", fromlist=["DynaFile"]).DynaFile(h5) as f:
+    with DynaFile(h5) as f:
         for k in frames:
             frames[k] = int(sum(f.num_frames(n) for n in splits["sequences"][k]))
+    strain = [s["strain_limit_fraction"] for s in stats_all.values()]
     summary = {"frames": frames["train"] + frames["test"], "frames_split": frames,
                "subjects": splits["subjects"], "sequences": splits["sequences"],
-               "simulate_s": t_sim.s, "simulated_frames": frames_total,
+               "simulate_s": t_sim.s, "simulated_frames": frames_total, "substeps": config.substeps,
                "frames_per_s": frames_total / max(t_sim.s, 1e-9), "write_s": t_write.s, "renders": renders,
-               "strain_limit_fraction": float(np.mean([s.get("strain_fraction", 0.0) for s in stats_all.values()])) if stats_all else None}
-    if args.validate:
-        from jsoft.sim import validate as sim_validate  # the simulator's own dataset report
-
-        summary["validation"] = sim_validate.validate_dataset(run_dir, body, splits)
-    update_metrics(run_dir, "data", summary)
+               "strain_limit_fraction": float(np.mean(strain)) if strain else None}
     (out / "summary.json").write_text(json.dumps({k: v for k, v in summary.items() if k != "sequences"}, indent=2))
     print(f"data: {summary['frames']} frames in {len(names)} sequences ({frames_total} simulated in {t_sim.s:.0f} s, "
           f"{summary['frames_per_s']:.0f} frames/s)")
-    return 0
+    return summary

@@ -1,4 +1,13 @@
-"""fit: Levenberg-Marquardt fit of shape and pose to every 4D sequence, and extraction of the offsets."""
+"""fit: Levenberg-Marquardt fit of shape and pose to every 4D sequence, and extraction of the offsets.
+
+Reads the run's `data/dyna.h5` (or `fit.data`: any Dyna-layout file or folder, e.g. a user's
+dyna_female.h5 with `body:` set to their SMPL file) and writes `fit/<sequence>.npz` (beta, theta, trans,
+offsets, per-frame residual, status, flags), one atomic file per sequence, so an interrupted run redoes
+only the sequences it had not finished. A stored fit made with other fit options is redone. With the
+simulator's truth (`data/truth/`), each sequence is scored (residual, beta and joint-angle error,
+offset error, per region, absorbed fraction) and a few noisy copies are fitted too. Results go to
+`fit/summary.json` and the `fit` part of metrics.json.
+"""
 from __future__ import annotations
 
 import argparse
@@ -10,19 +19,33 @@ import numpy as np
 
 from jsoft.fit import FitOptions
 
+# The library's defaults, except two measured on simulated data (120 running frames, 9 mm mean offsets):
+# shape from 8 frames instead of the first alone (beta error 0.26 -> 0.22) and soft-tissue vertices
+# weighted 0.1 in the solves (offset error 8.5 -> 4.8 mm, absorbed fraction 0.58 -> 0.27).
 DEFAULTS = {"fit": {**{f.name: f.default for f in dataclasses.fields(FitOptions)},
-                    "data": None,  # a Dyna-layout .h5 to fit instead of the run's data/dyna.h5 (e.g. dyna_female.h5)
+                    "shape_frames": 8,
+                    "soft_weight": 0.1,  # solve weight of soft-tissue vertices (1 = plain Eq. 4)
+                    "data": None,  # a Dyna-layout .h5 (or folder) to fit instead of the run's data/dyna.h5
                     "noise_mm": 1.0,  # also fit noisy copies of a few sequences (accuracy under noise)
                     "noise_sequences": 2}}
 
 
+def _options(f: dict) -> FitOptions:
+    return FitOptions(**{fl.name: f[fl.name] for fl in dataclasses.fields(FitOptions)})
+
+
 def check_config(cfg: dict) -> str | None:
     f = cfg["fit"]
-    if f["strategy"] not in ("scan", "kabsch", "chunk"):
-        return f"'fit.strategy' = {f['strategy']!r} (expected scan, kabsch or chunk)"
-    for key in ("chunk", "max_steps", "shape_frames"):
-        if f[key] < 1:
-            return f"'fit.{key}' = {f[key]} (expected at least 1)"
+    try:
+        _options(f)
+    except ValueError as err:
+        return f"'fit': {err}"
+    if not 0.0 < f["soft_weight"] <= 1.0:
+        return f"'fit.soft_weight' = {f['soft_weight']} (expected 0 < soft_weight <= 1)"
+    if f["noise_mm"] < 0 or f["noise_sequences"] < 0:
+        return "'fit.noise_mm' and 'fit.noise_sequences' must be >= 0"
+    if f["pose_vertices"] < 0 or f["atol"] <= 0 or f["rtol"] < 0:
+        return "'fit.pose_vertices' >= 0, 'fit.atol' > 0 and 'fit.rtol' >= 0 expected"
     return None
 
 
@@ -35,6 +58,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _mean(rows, key):
     vals = [r[key] for r in rows if r.get(key) is not None and np.isfinite(r[key])]
     return float(np.mean(vals)) if vals else None
+
+
+def _fingerprint(f: dict, body) -> str:
+    """What a stored fit depends on besides its meshes: the options, the soft weighting, the body."""
+    keys = [fl.name for fl in dataclasses.fields(FitOptions)] + ["soft_weight"]
+    return json.dumps({"options": {k: f[k] for k in keys}, "body": body.info.get("name"),
+                       "vertices": body.num_vertices}, sort_keys=True)
+
+
+def _result_from_store(stored: dict, options: FitOptions):
+    from jsoft import fit as fitlib
+
+    n = len(stored["theta"])
+    get = lambda k, default: stored[k] if k in stored else default  # noqa: E731
+    return fitlib.FitResult(
+        beta=stored["beta"], theta=stored["theta"], trans=stored["trans"], offsets=stored["offsets"],
+        residual_mm=get("residual_mm", np.full(n, np.nan, np.float32)),
+        status=get("status", np.zeros(n, np.int32)).astype(np.int32), steps=get("steps", np.zeros(n, np.int32)),
+        retried=get("retried", np.zeros(n, bool)).astype(bool), flagged=stored["flagged"].astype(bool),
+        shape_steps=int(get("shape_steps", 0)), shape_status=int(get("shape_status", 0)), timing={}, options=options)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -50,41 +93,53 @@ def run(args: argparse.Namespace) -> int:
     h5 = Path(f["data"]) if f["data"] else run_dir / "data" / "dyna.h5"
     if not f["data"]:
         require(run_dir, ["data/dyna.h5"], "data")
-    summary_path = run_dir / "fit" / "summary.json"
     body = load_body(cfg)
-    options = FitOptions(**{k: f[k] for k in (fl.name for fl in dataclasses.fields(FitOptions))})
+    options = _options(f)
+    weights = fitlib.soft_weights(body, f["soft_weight"]) if f["soft_weight"] < 1.0 else None
     vertices = fitlib.select_vertices(body, options.pose_vertices)
-    rig = fitlib.make_rig(body, vertices, options.weight_tol)
+    rig = fitlib.make_rig(body, vertices, options.weight_tol, weights)  # one rig (and one compile) for all
+    fingerprint = _fingerprint(f, body)
     has_truth = (run_dir / "data" / "truth").exists() and not f["data"]
     rows, fit_s, fitted_frames = [], 0.0, 0
     with DynaFile(h5) as dyna:
         names = dyna.names
-        todo = [n for n in names if args.force or not fit_path(run_dir, n).exists()]
+        if dyna.num_vertices and dyna.num_vertices != body.num_vertices:  # else fit_sequence checks each one
+            from jsoft.errors import InputError
+
+            raise InputError(h5, f"its meshes have {dyna.num_vertices} vertices but the body has {body.num_vertices}",
+                             "meshes registered to the run's body (set `body:` to the model they were made with)")
+
+        def done(name):
+            path = fit_path(run_dir, name)
+            if args.force or not path.exists():
+                return False
+            stored = read_fit(run_dir, name)
+            return str(stored.get("fingerprint", "")) == fingerprint
+
+        todo = [n for n in names if not done(n)]
         total = sum(dyna.num_frames(n) for n in todo)
+        if len(todo) < len(names):
+            print(f"fit: {len(names) - len(todo)} of {len(names)} sequences already fitted with these options")
         with tqdm(total=total, desc="fit", unit="frame", disable=None) as bar:
             for name in names:
                 if name in todo:
                     meshes = dyna.read(name)
-                    if meshes.shape[1] != body.num_vertices:
-                        from jsoft.errors import InputError
-
-                        raise InputError(h5, f"sequence '{name}' has {meshes.shape[1]} vertices but the body has "
-                                             f"{body.num_vertices}", "meshes registered to the run's body")
                     with Timer() as t:
                         res = fitlib.fit_sequence(body, meshes, options=options, rig=rig, vertices=vertices,
                                                   name=f"{h5}:{name}", progress=bar.update)
                     fit_s += t.s
                     fitted_frames += len(meshes)
-                    write_fit(run_dir, name, {**res.arrays(), "timing_s": np.asarray(t.s)})
+                    write_fit(run_dir, name, {**res.arrays(), "shape_steps": np.asarray(res.shape_steps),
+                                              "shape_status": np.asarray(res.shape_status),
+                                              "timing_s": np.asarray(t.s), "fingerprint": np.asarray(fingerprint)})
                 stored = read_fit(run_dir, name)
-                row = {"name": name, "frames": int(len(stored["theta"])), "failed_frames": int(stored["flagged"].sum()),
-                       "residual_mm_mean": float(np.nanmean(stored["residual_mm"][~stored["flagged"].astype(bool)]))
-                       if "residual_mm" in stored else None}
+                res = _result_from_store(stored, options)
+                ok = ~res.flagged
+                row = {"name": name, "frames": int(len(res.theta)), "failed_frames": res.failed_frames,
+                       "max_steps_frames": int((res.status == fitlib.MAX_STEPS).sum()),
+                       "steps_mean": float(res.steps.mean()),
+                       "residual_mm_mean": float(np.nanmean(res.residual_mm[ok])) if ok.any() else None}
                 if has_truth:
-                    res = fitlib.FitResult(**{k: stored[k] for k in ("beta", "theta", "trans", "offsets", "residual_mm",
-                                                                     "converged", "steps", "retried")},
-                                           flagged=stored["flagged"].astype(bool), shape_steps=0, shape_converged=True,
-                                           timing={}, options=options)
                     acc = fitlib.evaluate(body, res, read_truth(run_dir, name), span_frames=4)
                     row.update({k: v for k, v in acc.items() if k != "regions"})
                     row["regions"] = acc.get("regions")
@@ -108,22 +163,30 @@ def run(args: argparse.Namespace) -> int:
     summary = {
         "sequences": len(rows), "frames": int(sum(r["frames"] for r in rows)),
         "failed_frames": int(sum(r["failed_frames"] for r in rows)),
+        "max_steps_frames": int(sum(r["max_steps_frames"] for r in rows)),
         "residual_mm_mean": _mean(rows, "residual_mm_mean"),
         "offset_error_mm_mean": _mean(rows, "offset_error_mm_mean"),
         "offset_true_mm_mean": _mean(rows, "offset_true_mm_mean"),
         "beta_error_mean": _mean(rows, "beta_error_mean"),
         "joint_angle_error_deg_mean": _mean(rows, "joint_angle_error_deg_mean"),
+        "root_angle_error_deg_mean": _mean(rows, "root_angle_error_deg_mean"),
+        "trans_error_mm_mean": _mean(rows, "trans_error_mm_mean"),
         "absorbed_fraction": _mean(rows, "absorbed_fraction"), "rig_span_fraction": _mean(rows, "rig_span_fraction"),
+        "steps_mean": _mean(rows, "steps_mean"),
+        # Throughput of the sequences fitted by this invocation (compile time included; None if all reused).
         "frames_per_s": fitted_frames / fit_s if fit_s > 0 else None, "fit_s": fit_s,
-        "noise": {"noise_mm": f["noise_mm"], "residual_mm_mean": _mean(noisy, "residual_mm_mean"),
+        "soft_weight": f["soft_weight"],
+        "noise": {"noise_mm": f["noise_mm"], "sequences": [r["name"] for r in noisy],
+                  "residual_mm_mean": _mean(noisy, "residual_mm_mean"),
                   "offset_error_mm_mean": _mean(noisy, "offset_error_mm_mean"),
                   "beta_error_mean": _mean(noisy, "beta_error_mean"),
                   "joint_angle_error_deg_mean": _mean(noisy, "joint_angle_error_deg_mean")} if noisy else None,
         "regions": regions,
         "per_sequence": [{k: v for k, v in r.items() if k != "regions"} for r in rows],
     }
-    write_text(summary_path, json.dumps(summary, indent=2))
-    update_metrics(run_dir, "fit", {k: v for k, v in summary.items() if k != "per_sequence"})
+    (run_dir / "fit").mkdir(exist_ok=True)
+    write_text(run_dir / "fit" / "summary.json", json.dumps(summary, indent=2))
+    update_metrics(run_dir, "fit", {k: v for k, v in summary.items() if k not in ("per_sequence", "regions")})
     fmt = lambda v: "n/a" if v is None else f"{v:.2f}"  # noqa: E731
     print(f"fit: {summary['frames']} frames, residual {fmt(summary['residual_mm_mean'])} mm, offset error "
           f"{fmt(summary['offset_error_mm_mean'])} mm (offsets {fmt(summary['offset_true_mm_mean'])} mm), "

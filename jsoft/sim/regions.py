@@ -1,0 +1,474 @@
+"""Per-vertex soft-tissue parameters painted on ANY body from its rig, rest normals and positions.
+
+The simulator needs, per vertex, a natural frequency f (Hz), a damping ratio zeta and a tissue
+thickness h (m); h sets the hardening onset d = 0.5 h, the inner-body contact depth c = 0.4 h and the
+strain limit u_max = 1.5 h (`jsoft.sim.simulator`). They come from anatomical regions (breasts, lower
+belly, flanks, buttocks, thighs, posterior upper arms, chest / upper back, cheeks, calves; everything
+else is stiff and kinematic) painted in three steps:
+
+1. every joint of the rig is mapped to a canonical body part (pelvis, spine, chest, thigh, shin, upper
+   arm, ...) by its name; the CMU / MakeHuman cmu_mb rig of the default body, SMPL's 24 joints and the
+   7-joint toy body are known, any other rig raises `InputError` naming the joints it did not know;
+2. each vertex of the mean-shape rest mesh gets the part its skinning weights favour, a position along
+   that part's bone or up the torso (relative to the rig's own joints, so any stature or proportion
+   works) and its rest normal; ordered rules then label it with one region;
+3. the one-hot labels are diffused over the mesh (a few neighbour-averaging passes) so that parameters
+   blend smoothly across region borders instead of jumping from one vertex to the next.
+
+Per shape, a fatness score phi (volume / stature^2 of the shaped body, standardised against the body's
+own population of N(0, I) betas) scales thickness and frequency: h = h0 clip(1 + k phi, 0.3, 2) with
+k = 0.35 for fat-bearing regions and 0.15 for muscle, f = f0 h0 / h clipped to 1.5-20 Hz. The breast
+region blends between female-breast and male-chest parameters by a breast-prominence score measured on
+the shaped body (no sex label needed). Units: metres, seconds, Hz; the body is Y up, +Z forward, its
+left at +X.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import numpy as np
+
+from jsoft.body.geometry import neighbours
+from jsoft.errors import InputError
+
+# ---------------------------------------------------------------------------------------------------
+# The design table (mean body): simulator.md, "Region parameters". f0 Hz, zeta, h0 m, fat coefficient.
+
+
+class RegionDesign(NamedTuple):
+    f0: float  # natural frequency of the tether, Hz
+    zeta: float  # damping ratio
+    h0: float  # tissue thickness at phi = 0, metres
+    fat: float  # thickness gain per unit phi: 0.35 fat-bearing, 0.15 muscle
+
+
+REGIONS: dict[str, RegionDesign] = {
+    "breasts": RegionDesign(3.0, 0.12, 0.045, 0.35),  # female design; blended to "chest" by prominence
+    "belly": RegionDesign(5.0, 0.15, 0.030, 0.35),  # frequencies in the upper half of the note's ranges:
+    "flanks": RegionDesign(5.5, 0.15, 0.025, 0.35),  # mid-range values made walking peaks (p99) of average
+    "buttocks": RegionDesign(5.5, 0.17, 0.035, 0.35),  # bodies 11-15 mm, above the 2-10 mm target
+    "thighs": RegionDesign(8.0, 0.21, 0.025, 0.35),
+    "upper_arms": RegionDesign(6.0, 0.17, 0.0175, 0.35),
+    "chest": RegionDesign(7.5, 0.22, 0.015, 0.15),  # male chest (front); also the muscle variant of breasts
+    "upper_back": RegionDesign(7.5, 0.22, 0.015, 0.15),
+    "cheeks": RegionDesign(8.5, 0.25, 0.010, 0.35),
+    "calves": RegionDesign(10.0, 0.25, 0.0125, 0.15),
+}
+STIFF = "stiff"
+REGION_NAMES: tuple[str, ...] = tuple(REGIONS) + (STIFF,)
+FREQ_RANGE_HZ = (1.5, 20.0)
+THICKNESS_FACTOR_RANGE = (0.3, 2.0)
+
+# ---------------------------------------------------------------------------------------------------
+# Rigs: joint name -> canonical part. Sides come from the vertex's x coordinate, so names need none.
+
+PARTS = ("pelvis", "spine_low", "spine_mid", "chest", "neck", "head", "thigh", "shin", "foot",
+         "clavicle", "upper_arm", "forearm", "hand")
+TORSO_PARTS = ("pelvis", "spine_low", "spine_mid", "chest")
+
+_CMU = {
+    "Hips": "pelvis", "LHipJoint": "pelvis", "RHipJoint": "pelvis", "LowerBack": "spine_low",
+    "Spine": "spine_mid", "Spine1": "chest", "Neck": "neck", "Neck1": "neck", "Head": "head",
+    "LeftUpLeg": "thigh", "LeftLeg": "shin", "LeftFoot": "foot", "LeftToeBase": "foot",
+    "LeftShoulder": "clavicle", "LeftArm": "upper_arm", "LeftForeArm": "forearm", "LeftHand": "hand",
+    "LeftFingerBase": "hand", "LeftHandIndex1": "hand", "LeftHandFinger1": "hand", "LThumb": "hand",
+}
+_CMU.update({k.replace("Left", "Right").replace("LThumb", "RThumb").replace("LHip", "RHip"): v
+             for k, v in list(_CMU.items()) if k.startswith(("Left", "LThumb"))})
+_SMPL = {
+    "pelvis": "pelvis", "spine1": "spine_low", "spine2": "spine_mid", "spine3": "chest", "neck": "neck",
+    "head": "head", "jaw": "head", "left_eye_smplhf": "head", "right_eye_smplhf": "head",
+    "left_hip": "thigh", "left_knee": "shin", "left_ankle": "foot", "left_foot": "foot",
+    "left_collar": "clavicle", "left_shoulder": "upper_arm", "left_elbow": "forearm", "left_wrist": "hand",
+    "left_hand": "hand",
+}
+_SMPL.update({k.replace("left_", "right_"): v for k, v in list(_SMPL.items()) if k.startswith("left_")})
+_TOY = {"pelvis": "pelvis", "spine": "chest", "head": "head", "left_hip": "thigh", "left_knee": "shin",
+        "right_hip": "thigh", "right_knee": "shin"}
+RIGS = {"cmu": _CMU, "smpl": _SMPL, "toy": _TOY}
+# SMPL-H / SMPL-X finger joints (left_index1, ...) count as hand.
+_FINGER_WORDS = ("index", "middle", "pinky", "ring", "thumb")
+
+
+def joint_parts(joint_names, parents=None) -> tuple[str, ...]:
+    """Canonical part of each joint (K,) for a known rig; raises InputError for an unknown one.
+
+    A rig is known when every joint name is in one of the tables (CMU / MakeHuman cmu_mb, SMPL / SMPL-H /
+    SMPL-X body joints, the toy body); finger joints of SMPL-H/X count as hand.
+    """
+    names = tuple(joint_names)
+    best, best_unknown = None, None
+    for rig, table in RIGS.items():
+        unknown = [n for n in names if n not in table and not (rig == "smpl" and any(w in n for w in _FINGER_WORDS))]
+        if best_unknown is None or len(unknown) < len(best_unknown):
+            best, best_unknown = rig, unknown
+    if best_unknown:
+        shown = ", ".join(best_unknown[:6]) + (" ..." if len(best_unknown) > 6 else "")
+        raise InputError(None, f"unknown rig: cannot map joints {shown} to body regions",
+                         "CMU joint names (Hips, LeftUpLeg, Spine1, ...), SMPL's 24 (pelvis, left_hip, ...) or the toy body's")
+    table = RIGS[best]
+    return tuple(table.get(n, "hand") for n in names)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Host-side shape helpers (NumPy: painting and shape scores run once per shape, and eager JAX would
+# compile every small op for every new batch size)
+
+
+def shaped_np(body, beta) -> np.ndarray:
+    """T + Bs(beta) as float64 NumPy: beta (B,) -> (V, 3), or (N, B) -> (N, V, 3)."""
+    beta = np.asarray(beta, np.float64)
+    return np.asarray(body.template, np.float64) + np.einsum("vcb,...b->...vc", np.asarray(body.shapedirs, np.float64), beta)
+
+
+def joints_np(body, beta) -> np.ndarray:
+    """Rest joints J(beta) (K, 3) float64."""
+    return np.asarray(body.j_template, np.float64) + np.einsum("kcb,b->kc", np.asarray(body.j_shapedirs, np.float64),
+                                                               np.asarray(beta, np.float64))
+
+
+# ---------------------------------------------------------------------------------------------------
+# Painting
+
+
+@dataclasses.dataclass(frozen=True)
+class Regions:
+    """Region masks of one body (mesh connectivity and rig; independent of shape).
+
+    names (R,) region names, REGION_NAMES order (the last is "stiff");
+    label (V,) int32 hard region of each vertex (before blending);
+    weights (V, R) float32 smooth region weights after diffusion, rows sum to 1.
+    """
+
+    names: tuple[str, ...]
+    label: np.ndarray
+    weights: np.ndarray
+
+    def index(self, name: str) -> int:
+        return self.names.index(name)
+
+    def mask(self, name: str) -> np.ndarray:
+        """(V,) bool: the vertices labelled `name`."""
+        return self.label == self.index(name)
+
+
+class _Landmarks(NamedTuple):
+    hip: np.ndarray  # (3,) mean of the two hip joints (thigh roots)
+    hip_half_width: float
+    top: float  # torso top y: shoulder joints, else neck / head joint
+    half_width: float  # torso half width: |x| of the shoulder joints, else measured
+    bones: dict  # part -> (start (3,), end (3,)) for the LEFT limb (x > 0); mirrored for x < 0
+    head: np.ndarray | None  # head joint
+    head_top: float
+
+
+def _part_weights(body, parts) -> np.ndarray:
+    w = np.asarray(body.weights, np.float64)
+    onehot = np.zeros((len(parts), len(PARTS)))
+    for j, p in enumerate(parts):
+        onehot[j, PARTS.index(p)] = 1.0
+    return w @ onehot
+
+
+def _children(parents, j):
+    return [k for k, p in enumerate(parents) if p == j]
+
+
+def _landmarks(body, verts, joints, parts, pw) -> _Landmarks:
+    """Reference points of the rig, measured on the shaped rest pose."""
+    parents = body.parents
+    dominant = np.argmax(pw, axis=1)
+
+    def first(part):
+        """The root joint of a LEFT-side (x > 0) part: the one whose parent is of another part."""
+        cand = [j for j, p in enumerate(parts) if p == part and joints[j, 0] > 1e-4]
+        if not cand:
+            return None
+        roots = [j for j in cand if parents[j] < 0 or parts[parents[j]] != part]
+        return roots[0] if roots else cand[0]
+
+    bones = {}
+    for part, nxt in (("thigh", "shin"), ("shin", "foot"), ("upper_arm", "forearm"), ("forearm", "hand")):
+        j = first(part)
+        if j is None:
+            continue
+        k = first(nxt)
+        if k is not None:
+            end = joints[k]
+        else:  # no next part (toy knee): extend to the far end of the part's own vertices
+            sel = (dominant == PARTS.index(part)) & (verts[:, 0] > 0)
+            far = verts[sel][np.argmax(np.linalg.norm(verts[sel] - joints[j], axis=1))] if sel.any() else joints[j]
+            end = joints[j] + 0.8 * (far - joints[j])
+        bones[part] = (joints[j], end)
+    hips = [j for j, p in enumerate(parts) if p == "thigh" and (parents[j] < 0 or parts[parents[j]] != "thigh")]
+    if len(hips) < 2:
+        raise InputError(None, "the rig has no pair of hip (thigh) joints", "a humanoid rig with two legs")
+    hip = joints[hips].mean(0)
+    hip_half_width = float(np.abs(joints[hips, 0]).max())
+    arms = [j for j, p in enumerate(parts) if p == "upper_arm" and parts[parents[j]] != "upper_arm"]
+    torso_sel = np.isin(dominant, [PARTS.index(p) for p in TORSO_PARTS])
+    if arms:
+        top = float(joints[arms, 1].mean())
+        half_width = float(np.abs(joints[arms, 0]).mean())
+    else:
+        ref = [j for j, p in enumerate(parts) if p in ("neck", "head")]
+        top = float(joints[ref, 1].min()) if ref else float(verts[torso_sel, 1].max())
+        band = torso_sel & (np.abs(verts[:, 1] - (hip[1] + 0.7 * (top - hip[1]))) < 0.05 * (top - hip[1]) + 1e-3)
+        half_width = float(np.abs(verts[band, 0]).max()) if band.any() else hip_half_width
+    heads = [j for j, p in enumerate(parts) if p == "head"]
+    head = joints[heads[0]] if heads else None
+    head_sel = dominant == PARTS.index("head")
+    head_top = float(verts[head_sel, 1].max()) if head_sel.any() else float(verts[:, 1].max())
+    return _Landmarks(hip, hip_half_width, top, half_width, bones, head, head_top)
+
+
+def _bone_coordinate(verts, bone):
+    """Position along a LEFT-side bone (0 at its start, 1 at its end) of every vertex, mirrored for x < 0."""
+    start, end = bone
+    p = verts * np.where(verts[:, :1] < 0, np.array([-1.0, 1.0, 1.0]), 1.0)
+    axis = end - start
+    return ((p - start) @ axis) / max(float(axis @ axis), 1e-12)
+
+
+def _diffuse(onehot, idx, mask, passes: int):
+    """Blend labels: each pass replaces a vertex's weights by the mean of itself and its neighbours' mean."""
+    w = onehot.astype(np.float64)
+    deg = np.maximum(mask.sum(1, keepdims=True), 1)
+    for _ in range(passes):
+        nb = (w[idx] * mask[..., None]).sum(1) / deg
+        w = 0.5 * w + 0.5 * nb
+    return (w / w.sum(1, keepdims=True)).astype(np.float32)
+
+
+def rest_normals(vertices, faces) -> np.ndarray:
+    """Area-weighted unit vertex normals (V, 3) of one rest mesh (NumPy, host side)."""
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces)
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    n = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(n, f[:, k], fn)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+def paint(body, beta=None, passes: int = 6) -> Regions:
+    """Label every vertex with a region and blend the labels (see the module docstring).
+
+    body: any `Body` with a known rig; beta (B,) the shape to paint on (default: the mean shape, so all
+    shapes of one body share one painting); passes: neighbour-averaging passes of the blend.
+    """
+    parts = joint_parts(body.joint_names, body.parents)
+    beta = np.zeros(body.num_betas) if beta is None else np.asarray(beta, np.float64)
+    verts = shaped_np(body, beta)
+    joints = joints_np(body, beta)
+    normals = rest_normals(verts, body.faces)
+    pw = _part_weights(body, parts)
+    lm = _landmarks(body, verts, joints, parts, pw)
+    dom = np.array(PARTS)[np.argmax(pw, axis=1)]
+    torso_w = pw[:, [PARTS.index(p) for p in TORSO_PARTS]].sum(1)
+    x, y, z = verts.T
+    nx, _, nz = normals.T
+    height = max(lm.top - lm.hip[1], 1e-3)
+    tau = (y - lm.hip[1]) / height  # 0 at the hips, 1 at the shoulders
+    xi = np.abs(x) / max(lm.half_width, 1e-3)  # 0 on the midline, 1 under the shoulder joints
+    torso = np.isin(dom, TORSO_PARTS) | (torso_w > 0.5)
+    coord = {part: _bone_coordinate(verts, bone) for part, bone in lm.bones.items()}
+
+    label = np.full(len(verts), REGION_NAMES.index(STIFF), np.int32)
+    done = np.zeros(len(verts), bool)
+
+    def put(name, sel):
+        nonlocal done
+        sel = sel & ~done
+        label[sel] = REGION_NAMES.index(name)
+        done |= sel
+
+    if lm.head is not None:
+        eta = (y - lm.head[1]) / max(lm.head_top - lm.head[1], 1e-3)
+        face_front = z > lm.head[2] + 0.35 * max(lm.head_top - lm.head[1], 1e-3)
+        put("cheeks", (dom == "head") & (eta > -0.05) & (eta < 0.38) & face_front & (nz > 0.1) & (np.abs(x) > 0.02))
+    put("breasts", torso & (tau > 0.5) & (tau < 0.88) & (nz > 0.3) & (xi > 0.12) & (xi < 0.8))
+    put("chest", torso & (tau > 0.5) & (tau < 0.88) & (nz > 0.3) & (xi < 0.8))  # sternum strip
+    put("upper_back", torso & (tau > 0.45) & (tau < 0.95) & (nz < -0.3) & (xi > 0.12) & (xi < 0.85))
+    put("belly", torso & (tau > -0.1) & (tau < 0.45) & (nz > 0.35) & (xi < 0.8))
+    put("flanks", torso & (tau > -0.05) & (tau < 0.55) & (np.abs(nx) > 0.45) & (nz > -0.45))
+    if "thigh" in lm.bones:
+        tb = coord["thigh"]
+        thigh_len = float(np.linalg.norm(lm.bones["thigh"][1] - lm.bones["thigh"][0]))
+        near_hip = (y > lm.hip[1] - 0.35 * thigh_len) & (y < lm.hip[1] + 0.25 * height)
+        put("buttocks", (torso | (dom == "thigh")) & near_hip & (nz < -0.25) & (z < lm.hip[2]))
+        put("thighs", (dom == "thigh") & (tb > 0.12) & (tb < 0.78))
+    if "shin" in lm.bones:
+        sb = coord["shin"]
+        put("calves", (dom == "shin") & (sb > 0.08) & (sb < 0.65) & (nz < 0.15))
+    if "upper_arm" in lm.bones:
+        ab = coord["upper_arm"]
+        put("upper_arms", (dom == "upper_arm") & (ab > 0.15) & (ab < 0.85) & (nz < 0.25))
+    # The chest strip between the breasts only existed to keep the sternum out of "breasts".
+    label[label == REGION_NAMES.index("chest")] = REGION_NAMES.index(STIFF)
+    idx, mask = neighbours(body.faces, len(verts))
+    onehot = np.eye(len(REGION_NAMES), dtype=np.float32)[label]
+    weights = _diffuse(onehot, idx, mask, passes)
+    # The blend band lies on the soft side of each border: stiff vertices stay wholly stiff (kinematic),
+    # so narrow stiff strips (sternum, spine ridge) are not dissolved by the diffusion, and soft vertices
+    # next to stiff skin get a reduced soft weight (they thin out towards it, see `tissue`).
+    stiff = label == REGION_NAMES.index(STIFF)
+    weights[stiff] = onehot[stiff]
+    return Regions(REGION_NAMES, label, weights)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Shape-dependent scores
+
+
+class PopulationStats(NamedTuple):
+    mean: float  # mean of volume / stature^2 (kg/m^2 at 1 kg/L) over the body's shape population
+    std: float
+
+
+def fat_proxy(body, beta) -> np.ndarray:
+    """Volume / stature^2 (..., ) of the shaped rest body, in kg/m^2 at a density of 1 kg/L (a BMI-like number)."""
+    v = shaped_np(body, beta)
+    f = np.asarray(body.faces)
+    vol = np.einsum("...fi,...fi->...f", v[..., f[:, 0], :], np.cross(v[..., f[:, 1], :], v[..., f[:, 2], :])).sum(-1) / 6.0
+    height = v[..., 1].max(-1) - v[..., 1].min(-1)
+    return 1000.0 * vol / height ** 2
+
+
+def population_stats(body, samples: int = 256, seed: int = 0) -> PopulationStats:
+    """Mean and std of the fat proxy over N(0, I) betas (the population of the body's shape space).
+
+    A body whose metadata stores `fat_proxy_mean` / `fat_proxy_std` uses those instead. The sample is a
+    property of the body, not of a run, so its generator is fixed (NumPy, seed 0) rather than derived
+    from a config's seed: every run scores a shape the same way.
+    """
+    info = body.info
+    if "fat_proxy_mean" in info and "fat_proxy_std" in info:
+        return PopulationStats(float(info["fat_proxy_mean"]), float(info["fat_proxy_std"]))
+    betas = np.random.default_rng(seed).normal(size=(samples, body.num_betas))
+    fat = np.concatenate([fat_proxy(body, betas[i:i + 64]) for i in range(0, samples, 64)])
+    return PopulationStats(float(fat.mean()), float(fat.std()))
+
+
+def fatness(body, beta, stats: PopulationStats | None = None) -> np.ndarray:
+    """phi (..., ): the standardised fat proxy of shape beta (0 = population mean, +2 = heavy, -2 = thin)."""
+    stats = population_stats(body) if stats is None else stats
+    return (fat_proxy(body, beta) - stats.mean) / stats.std
+
+
+def breast_prominence(body, beta, regions: Regions | None = None) -> np.ndarray:
+    """Forward protrusion (..., ) in metres of the breast region over the sternum at the same height.
+
+    Measured on the shaped rest body: the foremost z of the breast-labelled vertices minus the foremost z
+    of the midline chest strip (|x| < 1.5 cm) in the same height band. About 0 for a flat male chest,
+    2-4 cm for a female body of the default shape space.
+    """
+    regions = paint(body) if regions is None else regions
+    v = shaped_np(body, beta)
+    sel = regions.mask("breasts")
+    if not sel.any():
+        return np.zeros(v.shape[:-2])
+    ys = np.asarray(body.template)[sel, 1]
+    lo, hi = ys.min(), ys.max()
+    t = np.asarray(body.template)
+    mid = (np.abs(t[:, 0]) < 0.015) & (t[:, 1] > lo) & (t[:, 1] < hi) & (t[:, 2] > np.median(t[sel, 2]) - 0.1)
+    if not mid.any():
+        return np.zeros(v.shape[:-2])
+    return v[..., sel, 2].max(-1) - v[..., mid, 2].max(-1)
+
+
+def breast_score(prominence, full: float = 0.025) -> np.ndarray:
+    """Blend weight (..., ) in [0, 1] of the female-breast design: 0 at a flat chest, 1 from `full` metres on."""
+    return np.clip(np.asarray(prominence) / full, 0.0, 1.0)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Per-vertex parameters of one shape
+
+
+class TissueParams(NamedTuple):
+    """Per-vertex soft-tissue parameters of one shaped body, all (V,) float32 NumPy arrays.
+
+    freq: natural frequency of the tether, Hz; zeta: damping ratio; thickness: tissue thickness h, m
+    (0 on kinematic vertices); soft: 1 where the vertex is simulated, 0 where it is kinematic (Delta = 0).
+    """
+
+    freq: np.ndarray
+    zeta: np.ndarray
+    thickness: np.ndarray
+    soft: np.ndarray
+
+
+class ShapeInfo(NamedTuple):
+    phi: float  # standardised fatness
+    fat_proxy: float  # volume / stature^2
+    breast: float  # breast-design blend weight in [0, 1]
+    prominence: float  # metres
+
+
+def tissue(body, beta=None, regions: Regions | None = None, *, stats: PopulationStats | None = None,
+           phi: float | None = None, breast: float | None = None, soft_threshold: float = 0.2,
+           full_weight: float = 0.75, min_thickness: float = 0.002,
+           fat_scaling: bool = True) -> tuple[TissueParams, ShapeInfo]:
+    """Per-vertex parameters of shape beta, with the shape scores they came from.
+
+    phi / breast override the measured fatness and breast blend (ablations, tests); soft_threshold: a
+    vertex whose blended soft weight is below it is kinematic (exactly Delta = 0), which keeps the stiff
+    regions still; from full_weight on a vertex has its region's full thickness (between the two it thins
+    and stiffens); tissue thinner than min_thickness (m) is kinematic too; fat_scaling=False uses the
+    mean-body table for every shape.
+    """
+    regions = paint(body) if regions is None else regions
+    beta = np.zeros(body.num_betas) if beta is None else np.asarray(beta, np.float64)
+    proxy = float(fat_proxy(body, beta))
+    stats = population_stats(body) if stats is None else stats
+    phi_v = (proxy - stats.mean) / stats.std if phi is None else float(phi)
+    prom = float(breast_prominence(body, beta, regions))
+    b = float(breast_score(prom)) if breast is None else float(breast)
+
+    names = [n for n in regions.names if n != STIFF]
+    design = {n: REGIONS[n] for n in names}
+    fb, fc = REGIONS["breasts"], REGIONS["chest"]
+    design["breasts"] = RegionDesign(  # frequency and thickness blended geometrically, the rest linearly
+        float(np.exp(b * np.log(fb.f0) + (1 - b) * np.log(fc.f0))), b * fb.zeta + (1 - b) * fc.zeta,
+        float(np.exp(b * np.log(fb.h0) + (1 - b) * np.log(fc.h0))), b * fb.fat + (1 - b) * fc.fat)
+    cols = [regions.index(n) for n in names]
+    w = regions.weights[:, cols].astype(np.float64)  # (V, R-1) soft-region weights
+    soft_w = w.sum(1)
+    wn = w / np.maximum(soft_w, 1e-12)[:, None]
+    f0 = np.array([design[n].f0 for n in names])
+    z0 = np.array([design[n].zeta for n in names])
+    h0 = np.array([design[n].h0 for n in names])
+    k0 = np.array([design[n].fat for n in names])
+    log_f = wn @ np.log(f0)
+    zeta = wn @ z0
+    h_design = np.exp(wn @ np.log(h0))
+    k = wn @ k0
+    factor = np.clip(1.0 + k * phi_v, *THICKNESS_FACTOR_RANGE) if fat_scaling else np.ones_like(k)
+    # In the blend band at a region's border (soft weight below `full_weight`) the tissue thins out
+    # towards the stiff side, and, as a shear layer (f ~ c_s / 4h), stiffens in proportion: amplitudes
+    # then fall like h^2 while the strain limit falls like h, so the border neither binds the limit nor
+    # shakes the stiff skin next to it. The interior keeps the table's frequency and damping.
+    ramp = np.clip((soft_w - soft_threshold) / (full_weight - soft_threshold), 0.0, 1.0)
+    thickness = h_design * factor * ramp
+    # Tissue thinner than min_thickness is kinematic: its strain limit (1.5 h) would be smaller than the
+    # motion the 20 Hz frequency cap still allows (about 1 mm at 1.5 g) and would bind all the time.
+    soft = (soft_w >= soft_threshold) & (thickness >= min_thickness)
+    thickness = np.where(soft, thickness, 0.0)
+    freq = np.clip(np.exp(log_f) / (factor * np.maximum(ramp, 1e-3)), *FREQ_RANGE_HZ)
+    params = TissueParams(freq.astype(np.float32), zeta.astype(np.float32), thickness.astype(np.float32),
+                          soft.astype(np.float32))
+    return params, ShapeInfo(float(phi_v), proxy, b, prom)
+
+
+def uniform_tissue(num_vertices: int, freq: float, zeta: float, thickness: float, soft=None) -> TissueParams:
+    """The same parameters on every vertex (tests and free-decay checks); soft (V,) optional mask."""
+    ones = np.ones(num_vertices, np.float32)
+    s = ones if soft is None else np.asarray(soft, np.float32)
+    return TissueParams(ones * freq, ones * zeta, ones * thickness * s, s)
+
+
+def region_of_vertex(regions: Regions, vertex: int) -> str:
+    """The hard region name of one vertex (for error messages)."""
+    return regions.names[int(regions.label[vertex])]

@@ -1,0 +1,703 @@
+"""The soft-tissue simulator: a skinned-frame nonlinear tethered membrane on the body surface.
+
+Every soft vertex i carries a world-frame displacement u_i from its skinned position x^_i = A_i v_i + b_i
+(LBS of the rest vertex v_i); the simulated surface is x_i = x^_i + u_i, and the rest-space ground truth
+is Delta_i = A_i^-1 u_i, so LBS(v + Delta) = x exactly (LBS is affine in the rest vertex). Per unit mass,
+in the world frame (simulator.md):
+
+    u'' = a_in                                              inertial forcing, a_in = -x^'' (smoothed)
+          - w^2 (1 + |u|^2 / d^2) (P_n + g_t P_t) u         hardening tether, anisotropic in the CURRENT
+                                                            skinned normal n (P_n = n n^T, P_t = I - P_n)
+          - 2 zeta w u'                                     tether damping (implicit)
+          + w^2 l^2 (Lap u)                                 membrane coupling (edge-length-weighted)
+          - c_c (u' - mean of the neighbours' u')           neighbour-relative damping (implicit in u')
+          [+ g - A_i g]                                     optional gravity about the rest-pose sag
+
+integrated by symplectic Euler with S substeps per 60 fps frame, h = 1 / (60 S); the forcing is
+interpolated linearly across the substeps. After each substep the position is projected onto the
+constraints and the velocity follows the projection (v <- v + (u_proj - u) / h):
+  inner-body contact u.n >= -c (tissue cannot pass through the muscle / bone underneath);
+  strain limit |u| <= u_max (a safety net), scaled down where A_i is close to singular (det A_i small,
+  near a sharply bent joint) so that Delta = A_i^-1 u stays bounded;
+  kinematic vertices (stiff regions) keep u = 0.
+
+Layout and cost: everything inside the scan is vertex-major with the batch of sequences LAST,
+u (V, 3, N), so that the neighbour gathers move contiguous rows of 3N floats (much faster on CPU than
+gathering (N, V, 3) or scattering); neighbour sums use a padded fixed-degree table. Per-shape arrays are
+jit ARGUMENTS (one compile for every shape), sequence lengths are cut into fixed chunks and batches are
+padded to a fixed size, so a whole dataset compiles once. Units: metres, seconds, radians.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Iterator, Sequence
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jsoft.body.geometry import neighbours
+from jsoft.body.lbs import has_pose_correctives
+from jsoft.errors import InputError, NumericalError
+from jsoft.sim import regions as R
+
+GRAVITY = np.array([0.0, -9.81, 0.0])  # m/s^2, Y up
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    """Static simulator settings (hashable: changing one recompiles).
+
+    substeps: S per frame (h = 1 / (fps S)); `choose_substeps` picks one from the stiffest vertex.
+    fps: frame rate of the input motion and of the output, Hz.
+    tangential_ratio: g_t, tangential / normal tether stiffness (the note suggests ~0.5; at 0.5-0.6 the
+      mixing of normal and tangential modes around thin limbs raised the upper arms' measured damping
+      0.035-0.047 above the design, at 0.7 every region's free decay is within 0.03).
+    coupling_length: l, membrane coupling length, m; capped per vertex at coupling_cap x its mean edge
+      length so that a fine mesh (face, hands) does not make the coupling arbitrarily stiff.
+    neighbour_damping: c_c, 1/s.
+    hardening, anisotropy, contact, strain_limit: the nonlinear terms (all on by default).
+    gravity: add g - A_i g (off by default: the rest pose already holds its sag; an ablation).
+    smooth_hz: (pass, stop) edges of the zero-phase low-pass applied to the joint trajectories before they
+      are differentiated twice, Hz (raised-cosine transition between them).
+    burn_in: lead-in frames simulated before the sequence and dropped (they absorb the start-up
+      transient). They are the motion's point reflection about its first frame (x(-k) = 2 x(0) - x(k),
+      R(-k) = R(0) R(k)^T R(0)): position and velocity are continuous at frame 0, so the tissue enters
+      the sequence already moving with it and no input frame is lost.
+    chunk: frames per compiled scan call (the last chunk is padded; one compile for every length).
+    max_speed: |u'| above this (m/s), or any non-finite value, is a blow-up.
+    det_floor, det_full: the strain limit is scaled by clip((det A - det_floor) / (det_full - det_floor), 0, 1).
+    """
+
+    substeps: int = 6
+    fps: float = 60.0
+    tangential_ratio: float = 0.7
+    coupling_length: float = 0.04
+    coupling_cap: float = 0.3
+    neighbour_damping: float = 6.0
+    hardening: bool = True
+    anisotropy: bool = True
+    contact: bool = True
+    strain_limit: bool = True
+    gravity: bool = False
+    hardening_onset: float = 0.5  # d = 0.5 h
+    contact_depth: float = 0.4  # c = 0.4 h
+    strain_max: float = 1.5  # u_max = 1.5 h
+    smooth_hz: tuple = (8.0, 12.0)
+    burn_in: int = 30
+    chunk: int = 60
+    max_speed: float = 30.0
+    det_floor: float = 0.15
+    det_full: float = 0.4
+
+    def replace(self, **kw) -> SimConfig:
+        return dataclasses.replace(self, **kw)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Arrays the scan consumes
+
+
+class Mesh(NamedTuple):
+    """Shape-independent arrays of one body (shared by every sequence of a batch).
+
+    weights (V, K); nb (V, D) int32 neighbour ids (padding points at the vertex itself);
+    lap_w (V, D) 1/m^2 Laplacian weights (4 / D_i) / |e_ij|^2, 0 on padding; lap_sum (V,) their row sums;
+    avg_w (V, D) 1 / D_i on real neighbours (the neighbour mean); edge_len (V,) mean edge length, m;
+    posedirs (V, 3, P) or (V, 3, 0) when the body has no pose correctives.
+    """
+
+    weights: jax.Array
+    nb: jax.Array
+    lap_w: jax.Array
+    lap_sum: jax.Array
+    avg_w: jax.Array
+    edge_len: jax.Array
+    posedirs: jax.Array
+
+
+class Shape(NamedTuple):
+    """Per-sequence arrays (stacked with the sequence axis LAST inside the scan).
+
+    rest (V, 3) shaped rest vertices T + Bs(beta); normals (V, 3) their rest normals;
+    omega (V,) rad/s; damping (V,) 2 zeta omega, 1/s; inv_d2 (V,) 1/d^2, 1/m^2; contact (V,) c, m;
+    umax (V,) m; soft (V,) 1 simulated / 0 kinematic; coupling (V,) omega^2 l_eff^2, m^2/s^2;
+    lap_w (V, D), lap_sum (V,), avg_w (V, D): the mesh's Laplacian and neighbour-mean weights restricted
+    to SOFT neighbours (a free boundary: the coupling does not pin a region's border to the kinematic
+    skin around it, which would stiffen small regions and shift their frequencies).
+    """
+
+    rest: jax.Array
+    normals: jax.Array
+    omega: jax.Array
+    damping: jax.Array
+    inv_d2: jax.Array
+    contact: jax.Array
+    umax: jax.Array
+    soft: jax.Array
+    coupling: jax.Array
+    lap_w: jax.Array
+    lap_sum: jax.Array
+    avg_w: jax.Array
+
+
+class State(NamedTuple):
+    """Scan carry: u, v, a_prev (V, 3, N); frame () int32; bad_frame, bad_vertex (N,) int32 (-1 = fine);
+    strain_hits, contact_hits (N,) int32 vertex-frames where the constraint bound; peak (N,) max |u|, m."""
+
+    u: jax.Array
+    v: jax.Array
+    a_prev: jax.Array
+    frame: jax.Array
+    bad_frame: jax.Array
+    bad_vertex: jax.Array
+    strain_hits: jax.Array
+    contact_hits: jax.Array
+    peak: jax.Array
+
+
+def mesh_arrays(body) -> Mesh:
+    """The body's neighbour table and Laplacian weights (template edge lengths), host-side NumPy -> jnp."""
+    v = np.asarray(body.template, np.float64)
+    idx, mask = neighbours(body.faces, len(v))
+    e = np.linalg.norm(v[idx] - v[:, None, :], axis=-1)
+    deg = np.maximum(mask.sum(1, keepdims=True), 1)
+    lap_w = np.where(mask, (4.0 / deg) / np.maximum(e, 1e-6) ** 2, 0.0)
+    avg_w = np.where(mask, 1.0 / deg, 0.0)
+    edge_len = (np.where(mask, e, 0.0).sum(1) / deg[:, 0])
+    pd = np.asarray(body.posedirs, np.float32) if has_pose_correctives(body) else np.zeros((len(v), 3, 0), np.float32)
+    return Mesh(jnp.asarray(body.weights, jnp.float32), jnp.asarray(idx), jnp.asarray(lap_w, jnp.float32),
+                jnp.asarray(lap_w.sum(1), jnp.float32), jnp.asarray(avg_w, jnp.float32),
+                jnp.asarray(edge_len, jnp.float32), jnp.asarray(pd))
+
+
+def shape_arrays(body, beta, params: R.TissueParams, mesh: Mesh, config: SimConfig) -> Shape:
+    """Per-shape arrays from tissue parameters (NumPy float32, ready to stack)."""
+    rest = R.shaped_np(body, beta)
+    normals = R.rest_normals(rest, body.faces)
+    f = np.asarray(params.freq, np.float64)
+    h = np.asarray(params.thickness, np.float64)
+    soft = np.asarray(params.soft, np.float64) * (h > 0)
+    omega = 2 * np.pi * f
+    d = np.maximum(config.hardening_onset * h, 1e-6)
+    l_eff = np.minimum(config.coupling_length, config.coupling_cap * np.asarray(mesh.edge_len, np.float64))
+    nb = np.asarray(mesh.nb)
+    nb_soft = soft[nb] * (np.asarray(mesh.avg_w) > 0)  # (V, D) real, soft neighbours
+    deg = np.maximum(nb_soft.sum(1, keepdims=True), 1.0)
+    base_lap = np.asarray(mesh.lap_w, np.float64) * np.maximum((np.asarray(mesh.avg_w) > 0).sum(1, keepdims=True), 1)
+    lap_w = base_lap * nb_soft / deg  # (4 / D_soft) / |e|^2 over the soft neighbours
+    avg_w = nb_soft / deg
+    f32 = lambda a: np.asarray(a, np.float32)
+    return Shape(
+        rest=f32(rest), normals=f32(normals), omega=f32(omega), damping=f32(2 * np.asarray(params.zeta) * omega),
+        inv_d2=f32(1.0 / d ** 2 if config.hardening else np.zeros_like(d)), contact=f32(config.contact_depth * h),
+        umax=f32(config.strain_max * h), soft=f32(soft), coupling=f32(omega ** 2 * l_eff ** 2 * soft),
+        lap_w=f32(lap_w), lap_sum=f32(lap_w.sum(1)), avg_w=f32(avg_w))
+
+
+def stiffest_rate(shape: Shape, mesh: Mesh, config: SimConfig) -> float:
+    """An upper bound (rad/s) on the fastest mode: tether at full hardening plus the coupling's largest
+    Laplacian eigenvalue (Gershgorin: twice the row sum of the weights)."""
+    soft = np.asarray(shape.soft) > 0
+    if not soft.any():
+        return 0.0
+    hard = 1.0 + (config.strain_max / config.hardening_onset) ** 2 if config.hardening else 1.0
+    w2 = np.asarray(shape.omega, np.float64) ** 2 * hard + np.asarray(shape.coupling, np.float64) * 2 * np.asarray(shape.lap_sum)
+    return float(np.sqrt(w2[soft].max()))
+
+
+def choose_substeps(shapes: Sequence[Shape], mesh: Mesh, config: SimConfig, courant: float = 1.2) -> int:
+    """Smallest S with h * (fastest rate) <= courant for every shape (symplectic Euler needs < 2)."""
+    rate = max(stiffest_rate(s, mesh, config) for s in shapes)
+    return max(2, int(np.ceil(rate / (config.fps * courant))))
+
+
+# ---------------------------------------------------------------------------------------------------
+# Host-side motion preprocessing (float64 NumPy: the second differences must not lose digits)
+
+
+def lowpass_zero_phase(x: np.ndarray, fps: float, band: tuple, pad: int = 32) -> np.ndarray:
+    """Zero-phase low-pass along axis 0 by FFT: gain 1 below band[0] Hz, raised cosine to 0 at band[1].
+
+    The signal is extended by odd reflection about its end frames (continuing the velocity, so a motion at
+    constant velocity stays exactly linear), filtered, and cut back. Returns frames -2 .. T+1 of the
+    filtered signal, (T + 4, ...): the callers need two frames of look-back and look-ahead.
+    """
+    x = np.asarray(x, np.float64)
+    t = len(x)
+    p = max(pad, 2)
+    padded = np.pad(x, [(p, p)] + [(0, 0)] * (x.ndim - 1), mode="reflect", reflect_type="odd") if t > 1 else np.repeat(x, 2 * p + 1, 0)
+    n = len(padded)
+    # Remove the line through the two ends first: the FFT treats the signal as periodic, and a ramp's
+    # wrap-around jump would ring through the whole sequence (a body walking away would "vibrate").
+    ramp = np.linspace(0.0, 1.0, n).reshape((-1,) + (1,) * (x.ndim - 1))
+    trend = padded[:1] + ramp * (padded[-1:] - padded[:1])
+    padded = padded - trend
+    f = np.fft.rfftfreq(n, 1.0 / fps)
+    lo, hi = band
+    gain = np.where(f <= lo, 1.0, np.where(f >= hi, 0.0, 0.5 * (1 + np.cos(np.pi * (f - lo) / max(hi - lo, 1e-9)))))
+    y = np.fft.irfft(np.fft.rfft(padded, axis=0) * gain.reshape((-1,) + (1,) * (x.ndim - 1)), n=n, axis=0) + trend
+    return y[p - 2: p + t + 2]
+
+
+def rodrigues_np(aa) -> np.ndarray:
+    """Axis-angle (..., 3) -> rotation matrices (..., 3, 3), float64 NumPy (series near 0)."""
+    aa = np.asarray(aa, np.float64)
+    t2 = np.sum(aa * aa, -1)[..., None, None]
+    small = t2 < 1e-8
+    t = np.sqrt(np.where(small, 1.0, t2))
+    a = np.where(small, 1.0 - t2 / 6.0, np.sin(t) / t)
+    b = np.where(small, 0.5 - t2 / 24.0, (1.0 - np.cos(t)) / np.where(small, 1.0, t2))
+    x, y, z = aa[..., 0], aa[..., 1], aa[..., 2]
+    o = np.zeros_like(x)
+    k = np.stack([np.stack([o, -z, y], -1), np.stack([z, o, -x], -1), np.stack([-y, x, o], -1)], -2)
+    return np.eye(3) + a * k + b * (k @ k)
+
+
+def joint_affines(body, beta, theta, trans) -> tuple[np.ndarray, np.ndarray]:
+    """Per-joint skinning transforms x = G v + t of every frame, float64 NumPy (no compile per length).
+
+    theta (T, K, 3), trans (T, 3) -> G (T, K, 3, 3), t (T, K, 3); the same maths as
+    jsoft.body.lbs.joint_transforms (local rotations in world-aligned joint frames, root pivot J_0).
+    """
+    rest_j = R.joints_np(body, beta)
+    rot = rodrigues_np(theta)
+    T, K = rot.shape[:2]
+    g = np.zeros((T, K, 3, 3))
+    p = np.zeros((T, K, 3))
+    for j, par in enumerate(body.parents):  # parents come first, so one pass suffices
+        if par < 0:
+            g[:, j] = rot[:, j]
+            p[:, j] = rest_j[j]
+        else:
+            g[:, j] = g[:, par] @ rot[:, j]
+            p[:, j] = p[:, par] + g[:, par] @ (rest_j[j] - rest_j[par])
+    t = p - np.einsum("tkij,kj->tki", g, rest_j) + np.asarray(trans, np.float64)[:, None, :]
+    return g, t
+
+
+def lead_in_affines(g, t, frames: int) -> tuple[np.ndarray, np.ndarray]:
+    """Prepend the point reflection of a motion about its first frame, joint by joint.
+
+    g (T, K, 3, 3), t (T, K, 3) affine joint maps M_k = (g_k, t_k); frame -k is M_0 M_k^-1 M_0, i.e.
+    (g0 gk^T g0, g0 gk^T (t0 - tk) + t0): positions and velocities continue smoothly through frame 0 (a
+    translation at constant velocity stays exactly linear), so the burn-in enters the sequence already
+    moving with it. Returns (frames + T, ...) arrays.
+    """
+    if frames <= 0:
+        return g, t
+    T = len(g)
+    k = np.arange(frames, 0, -1)
+    if T > 1:  # reflect back and forth when the clip is shorter than the burn-in
+        k = (T - 1) - np.abs((k % (2 * (T - 1))) - (T - 1))
+    else:
+        k = np.zeros_like(k)
+    g0, t0 = g[0], t[0]
+    gk_t = np.swapaxes(g[k], -1, -2)
+    g_pre = np.einsum("kij,nkjl,klm->nkim", g0, gk_t, g0)
+    t_pre = np.einsum("kij,nkjl,nkl->nki", g0, gk_t, t0[None] - t[k]) + t0
+    return np.concatenate([g_pre, g]), np.concatenate([t_pre, t])
+
+
+def lead_in(theta, trans, frames: int):
+    """The point reflection of theta (T, K, 3), trans (T, 3) about frame 0 (`frames` frames put before it),
+    as poses: rotations R0 Rk^T R0, translations 2 x0 - xk. For inspection; the simulator reflects the
+    joint transforms directly (`lead_in_affines`)."""
+    from jsoft.motion._batch import matrix_to_aa
+
+    theta = np.asarray(theta, np.float32)
+    trans = np.asarray(trans, np.float32)
+    if frames <= 0:
+        return theta, trans
+    T = len(theta)
+    k = np.arange(frames, 0, -1)
+    k = (T - 1) - np.abs((k % (2 * (T - 1))) - (T - 1)) if T > 1 else np.zeros_like(k)
+    r = rodrigues_np(theta)
+    pre = np.einsum("kij,nkjl,klm->nkim", r[0], np.swapaxes(r[k], -1, -2), r[0])
+    return (np.concatenate([np.asarray(matrix_to_aa(pre), np.float32), theta]),
+            np.concatenate([(2 * trans[0] - trans[k]).astype(np.float32), trans]))
+
+
+class Motion(NamedTuple):
+    """Per-frame joint inputs of one sequence (NumPy).
+
+    G (T, K, 3, 3), t (T, K, 3): joint affine transforms x = G v + t (unsmoothed: output and normals);
+    Ga (T + 1, K, 3, 3), ta (T + 1, K, 3): second time derivatives of the smoothed transforms at frames
+    -1 .. T-1, 1/s^2 and m/s^2 (so that x^''_i = sum_j w_ij (Ga_j v_i + ta_j) exactly, linear in v_i);
+    pose (T, P): pose-corrective feature (P = 0 without correctives).
+    """
+
+    G: np.ndarray
+    t: np.ndarray
+    Ga: np.ndarray
+    ta: np.ndarray
+    pose: np.ndarray
+
+
+def motion_inputs(body, beta, theta, trans, config: SimConfig, burn_in: int = 0) -> Motion:
+    """Joint transforms and their smoothed second differences for one sequence (theta (T, K, 3), trans (T, 3)),
+    with `burn_in` lead-in frames prepended (`lead_in_affines`): the result has burn_in + T frames."""
+    theta = np.asarray(theta, np.float32)
+    trans = np.asarray(trans, np.float32)
+    if theta.ndim != 3 or theta.shape[1:] != (body.num_joints, 3) or trans.shape != (len(theta), 3):
+        raise InputError(None, f"motion of shape theta {theta.shape}, trans {trans.shape}",
+                         f"theta (T, {body.num_joints}, 3) and trans (T, 3)")
+    g, b = lead_in_affines(*joint_affines(body, beta, theta, trans), burn_in)
+    T, K = g.shape[:2]
+    flat = np.concatenate([g.reshape(T, -1), b.reshape(T, -1)], 1)
+    s = lowpass_zero_phase(flat, config.fps, config.smooth_hz)  # frames -2 .. T+1
+    acc = (s[2:-1] - 2 * s[1:-2] + s[:-3]) * config.fps ** 2  # frames -1 .. T-1
+    ga, ta = acc[:, :9 * K].reshape(-1, K, 3, 3), acc[:, 9 * K:].reshape(-1, K, 3)
+    if has_pose_correctives(body):
+        rot = rodrigues_np(theta)
+        pose = (rot[:, 1:] - np.eye(3)).reshape(len(theta), -1)
+        pose = np.concatenate([np.repeat(pose[:1], burn_in, 0), pose])  # correctives of the first pose
+    else:
+        pose = np.zeros((T, 0))
+    f32 = lambda a: np.asarray(a, np.float32)
+    return Motion(f32(g), f32(b), f32(ga), f32(ta), f32(pose))
+
+
+# ---------------------------------------------------------------------------------------------------
+# The compiled core (layout: vertex-major, sequences last)
+
+
+# Small-vector algebra written out component by component: XLA on CPU runs reductions over a length-3
+# axis far slower than the equivalent sums of strided slices (measured ~2x on the whole frame).
+
+
+def _dot(a, b):
+    """(V, 3, N) . (V, 3, N) -> (V, 1, N)."""
+    return jnp.sum(a * b, axis=1, keepdims=True)
+
+
+def _matvec(m, x):
+    """(V, 3, 3, N) @ (V, 3, N) -> (V, 3, N)."""
+    return m[:, :, 0] * x[:, 0:1] + m[:, :, 1] * x[:, 1:2] + m[:, :, 2] * x[:, 2:3]
+
+
+def _cross(a, b):
+    """Cross products along axis 1 of (V, 3, N) arrays."""
+    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
+    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
+    return jnp.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=1)
+
+
+def _inverse_and_det(m):
+    """Adjugate inverse and determinant of (V, 3, 3, N) matrices (rows m[:, i])."""
+    r0, r1, r2 = m[:, 0], m[:, 1], m[:, 2]
+    c0, c1, c2 = _cross(r1, r2), _cross(r2, r0), _cross(r0, r1)
+    det = r0[:, 0] * c0[:, 0] + r0[:, 1] * c0[:, 1] + r0[:, 2] * c0[:, 2]  # (V, N)
+    inv = jnp.stack([c0, c1, c2], axis=2) / jnp.where(jnp.abs(det) > 1e-12, det, 1e-12)[:, None, None, :]
+    return inv, det
+
+
+def _blend(weights, per_joint):
+    """Skinning-weight blend of per-joint arrays (K, ..., N) -> (V, ..., N) as one matmul."""
+    k = per_joint.shape[0]
+    out = weights @ per_joint.reshape(k, -1)
+    return out.reshape((weights.shape[0],) + per_joint.shape[1:])
+
+
+def _frame(cfg: SimConfig, mesh: Mesh, shape: Shape, state: State, inputs):
+    """Advance every sequence by one frame (S substeps); returns (state, (x, delta)) with (V, 3, N) outputs.
+
+    Inside the substep loop each vector is kept as three (V, N) component arrays: XLA on CPU vectorises
+    those cleanly, where (V, 3, N) arrays with length-3 reductions ran ~30 % slower (measured).
+    """
+    G, t, Ga, ta, pose = inputs  # (K, 3, 3, N), (K, 3, N), (K, 3, 3, N), (K, 3, N), (P, N)
+    S = cfg.substeps
+    h = 1.0 / (cfg.fps * S)
+    A = _blend(mesh.weights, G)  # (V, 3, 3, N)
+    b = _blend(mesh.weights, t)  # (V, 3, N)
+    rest = shape.rest
+    if mesh.posedirs.shape[-1]:
+        rest = rest + jnp.einsum("vcp,pn->vcn", mesh.posedirs, pose)
+    xhat = _matvec(A, rest) + b
+    n = _matvec(A, shape.normals)
+    n = n * jax.lax.rsqrt(jnp.maximum(_dot(n, n), 1e-12))
+    # Inertial forcing: minus the second derivative of the smoothed skinned positions, exact in v_i.
+    a_now = -(_matvec(_blend(mesh.weights, Ga), shape.rest) + _blend(mesh.weights, ta))
+    if cfg.gravity:
+        g = jnp.asarray(GRAVITY, jnp.float32)[None, :, None]
+        a_now = a_now + g - _matvec(A, jnp.broadcast_to(g, a_now.shape))
+    inv, det = _inverse_and_det(A)
+    cond = jnp.clip((det - cfg.det_floor) / (cfg.det_full - cfg.det_floor), 0.0, 1.0)  # (V, N)
+
+    w2 = shape.omega ** 2
+    inv_d2, contact, soft = shape.inv_d2, shape.contact, shape.soft
+    umax = shape.umax * cond
+    kc = shape.coupling
+    inv_denom = 1.0 / (1.0 + h * (shape.damping + cfg.neighbour_damping))
+    lap_w, avg_w, nb = shape.lap_w, shape.avg_w, mesh.nb  # (V, D, N), (V, D, N), (V, D)
+    lap_sum = shape.lap_sum
+    gt = cfg.tangential_ratio if cfg.anisotropy else 1.0
+    cc = cfg.neighbour_damping
+    inv_h = 1.0 / h
+    comps = lambda x: (x[:, 0], x[:, 1], x[:, 2])
+    n0, n1, n2 = comps(n)
+    ap0, ap1, ap2 = comps(state.a_prev)
+    an0, an1, an2 = comps(a_now)
+    # Per-frame quantities and the state are materialised once (optimization_barrier): XLA would
+    # otherwise fuse them into every consumer and recompute them in each substep.
+    (n0, n1, n2, ap0, ap1, ap2, an0, an1, an2, w2, umax, inv_denom) = jax.lax.optimization_barrier(
+        (n0, n1, n2, ap0, ap1, ap2, an0, an1, an2, w2, umax, inv_denom))
+    def substep(s, uv):
+        """One symplectic-Euler substep of the stacked state uv = (u, u') (V, 6, N)."""
+        alpha = (s.astype(jnp.float32) + 0.5) / S
+        a0, a1, a2 = ap0 + alpha * (an0 - ap0), ap1 + alpha * (an1 - ap1), ap2 + alpha * (an2 - ap2)
+        # One gather of the (u, u') rows per neighbour slot feeds both the Laplacian and the neighbour mean.
+        acc = jnp.zeros_like(uv)
+        for d in range(nb.shape[1]):
+            g = uv[nb[:, d]]
+            acc = acc + jnp.concatenate([lap_w[:, d, None, :] * g[:, :3], avg_w[:, d, None, :] * g[:, 3:]], axis=1)
+        u0, u1, u2, v0, v1, v2 = (uv[:, c] for c in range(6))
+        l0, l1, l2 = acc[:, 0] - lap_sum * u0, acc[:, 1] - lap_sum * u1, acc[:, 2] - lap_sum * u2
+        un = u0 * n0 + u1 * n1 + u2 * n2
+        k = w2 * (1.0 + (u0 * u0 + u1 * u1 + u2 * u2) * inv_d2)  # hardening tether stiffness
+        kn = k * (1.0 - gt) * un
+        # (P_n + g_t P_t) u = g_t u + (1 - g_t) (u.n) n; then the implicit-damping velocity update.
+        v0 = (v0 + h * (a0 - k * gt * u0 - kn * n0 + kc * l0 + cc * acc[:, 3])) * inv_denom
+        v1 = (v1 + h * (a1 - k * gt * u1 - kn * n1 + kc * l1 + cc * acc[:, 4])) * inv_denom
+        v2 = (v2 + h * (a2 - k * gt * u2 - kn * n2 + kc * l2 + cc * acc[:, 5])) * inv_denom
+        x0, x1, x2 = u0 + h * v0, u1 + h * v1, u2 + h * v2
+        y0, y1, y2 = x0, x1, x2
+        if cfg.contact:
+            push = jnp.maximum(-contact - (x0 * n0 + x1 * n1 + x2 * n2), 0.0)
+            y0, y1, y2 = y0 + push * n0, y1 + push * n1, y2 + push * n2
+        scale = soft
+        if cfg.strain_limit:
+            scale = scale * jnp.minimum(1.0, umax * jax.lax.rsqrt(jnp.maximum(y0 * y0 + y1 * y1 + y2 * y2, 1e-18)))
+        y0, y1, y2 = y0 * scale, y1 * scale, y2 * scale
+        # The velocity follows the projection, so a constraint removes the motion it blocks.
+        v0, v1, v2 = v0 + (y0 - x0) * inv_h, v1 + (y1 - x1) * inv_h, v2 + (y2 - x2) * inv_h
+        return jnp.stack([y0, y1, y2, v0, v1, v2], axis=1)
+
+    # A loop (not unrolled): its carry is materialised once per substep. Unrolled, XLA fused each state
+    # component into all of its consumers and recomputed the substep chain several times (measured 3x).
+    uv = jax.lax.fori_loop(0, S, substep, jnp.concatenate([state.u, state.v], axis=1))
+    u, v = uv[:, :3], uv[:, 3:]
+    u0, u1, u2, v0, v1, v2 = (uv[:, c] for c in range(6))
+    # Constraint activity at the end of the frame (a projected vertex sits exactly on its constraint).
+    un_end = u0 * n0 + u1 * n1 + u2 * n2
+    r_end = jnp.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
+    contact_bound = (un_end <= -contact * (1.0 - 1e-4)) if cfg.contact else jnp.zeros(soft.shape, bool)
+    strain_bound = (r_end >= umax * (1.0 - 1e-4)) & (umax > 0) if cfg.strain_limit else jnp.zeros(soft.shape, bool)
+    delta = _matvec(inv, u)
+    x = xhat + u
+    # Blow-up watch: the first frame with a non-finite value or an absurd speed, and where.
+    speed2 = v0 * v0 + v1 * v1 + v2 * v2  # (V, N)
+    finite = jnp.isfinite(speed2) & jnp.isfinite(u0 + u1 + u2)
+    badness = jnp.where(finite, speed2, jnp.inf)
+    worst = jnp.argmax(badness, axis=0).astype(jnp.int32)
+    is_bad = jnp.max(badness, axis=0) > cfg.max_speed ** 2
+    first = is_bad & (state.bad_frame < 0)
+    live = soft > 0
+    mag2 = jnp.where(finite, r_end * r_end, 0.0)
+    new_state = State(
+        u=u, v=v, a_prev=a_now, frame=state.frame + 1,
+        bad_frame=jnp.where(first, state.frame, state.bad_frame),
+        bad_vertex=jnp.where(first, worst, state.bad_vertex),
+        strain_hits=state.strain_hits + jnp.sum(strain_bound & live, axis=0, dtype=jnp.int32),
+        contact_hits=state.contact_hits + jnp.sum(contact_bound & live, axis=0, dtype=jnp.int32),
+        peak=jnp.maximum(state.peak, jnp.sqrt(jnp.max(mag2, axis=0))),
+    )
+    return new_state, (x, delta)
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",), donate_argnames=("state",))
+def _run_chunk(cfg: SimConfig, mesh: Mesh, shape: Shape, state: State, inputs):
+    """lax.scan of `_frame` over one chunk: inputs with a leading frame axis; outputs (C, V, 3, N)."""
+    return jax.lax.scan(lambda st, x: _frame(cfg, mesh, shape, st, x), state, inputs)
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def _initial_state(cfg: SimConfig, mesh: Mesh, shape: Shape, Ga0, ta0) -> State:
+    a0 = -(_matvec(_blend(mesh.weights, Ga0), shape.rest) + _blend(mesh.weights, ta0))
+    v_, _, n_ = shape.rest.shape
+    z = jnp.zeros((v_, 3, n_), jnp.float32)
+    zi = jnp.zeros((n_,), jnp.int32)
+    return State(z, z, a0, jnp.zeros((), jnp.int32), zi - 1, zi - 1, zi, zi, jnp.zeros((n_,), jnp.float32))
+
+
+# ---------------------------------------------------------------------------------------------------
+# Driving the core: batches of sequences, chunk by chunk
+
+
+class Job(NamedTuple):
+    """One sequence to simulate: a name (for messages), shape beta (B,), theta (T, K, 3), trans (T, 3),
+    and its tissue parameters (None: painted from the body)."""
+
+    name: str
+    beta: np.ndarray
+    theta: np.ndarray
+    trans: np.ndarray
+    params: R.TissueParams | None = None
+
+
+class Chunk(NamedTuple):
+    """Output frames [start, start + len) of job `job` (after the burn-in is dropped):
+    vertices and offsets (c, V, 3) float32, metres."""
+
+    job: int
+    start: int
+    vertices: np.ndarray
+    offsets: np.ndarray
+
+
+class Done(NamedTuple):
+    """Job `job` is finished; stats: frames, strain / contact binding fractions of soft vertex-frames,
+    peak |u| (m), substeps."""
+
+    job: int
+    stats: dict
+
+
+class Simulator:
+    """Simulates batches of sequences on one body with one compiled scan.
+
+        sim = Simulator(body, SimConfig(), batch=8)
+        for event in sim.stream(jobs): ...           # Chunk / Done events, memory bounded by one chunk
+        result = sim.simulate_one(job)               # whole arrays, for tests and small runs
+
+    regions: the body's painting (computed once when None) — used for default tissue parameters and to
+    name the region in blow-up messages.
+    """
+
+    def __init__(self, body, config: SimConfig = SimConfig(), batch: int = 8, regions: R.Regions | None = None):
+        self.body = body
+        self.config = config
+        self.batch = int(batch)
+        self.mesh = mesh_arrays(body)
+        self._regions = regions
+        self._stats = None
+
+    @property
+    def regions(self) -> R.Regions:
+        if self._regions is None:
+            self._regions = R.paint(self.body)
+        return self._regions
+
+    def tissue(self, beta) -> R.TissueParams:
+        """Default per-vertex parameters of shape beta (painted regions, measured fatness)."""
+        if self._stats is None:
+            self._stats = R.population_stats(self.body)
+        return R.tissue(self.body, beta, self.regions, stats=self._stats)[0]
+
+    def shape(self, beta, params: R.TissueParams | None = None) -> Shape:
+        params = self.tissue(beta) if params is None else params
+        return shape_arrays(self.body, beta, params, self.mesh, self.config)
+
+    def check_stability(self, shape: Shape, name: str = "") -> None:
+        """Raise NumericalError when the configured substeps cannot be stable for this shape."""
+        rate = stiffest_rate(shape, self.mesh, self.config)
+        limit = 1.9 * self.config.fps * self.config.substeps
+        if rate > limit:
+            need = choose_substeps([shape], self.mesh, self.config)
+            raise NumericalError(f"{name or 'sequence'}: substeps = {self.config.substeps} is unstable for its stiffest "
+                                 f"vertex ({rate:.0f} rad/s > {limit:.0f}); use substeps >= {need}")
+
+    def stream(self, jobs: Sequence[Job], check: bool = True) -> Iterator[Chunk | Done]:
+        """Simulate `jobs` in batches (sorted by length so a batch wastes little padding)."""
+        order = sorted(range(len(jobs)), key=lambda i: -len(jobs[i].theta))
+        for start in range(0, len(order), self.batch):
+            yield from self._run_batch([(i, jobs[i]) for i in order[start:start + self.batch]], check)
+
+    def _run_batch(self, items, check: bool):
+        cfg = self.config
+        c = cfg.chunk
+        shapes, motions = [], []
+        for _, job in items:
+            if len(job.theta) < 2:
+                raise InputError(None, f"sequence {job.name} has {len(job.theta)} frames", "at least 2")
+            shp = self.shape(job.beta, job.params)
+            if check:
+                self.check_stability(shp, job.name)
+            shapes.append(shp)
+            motions.append(motion_inputs(self.body, job.beta, job.theta, job.trans, cfg, burn_in=cfg.burn_in))
+        n_real = len(items)
+        while len(shapes) < self.batch:  # pad the batch with copies (outputs ignored): one compile
+            shapes.append(shapes[0])
+            motions.append(motions[0])
+        lengths = [len(m.G) for m in motions[:n_real]]
+        t_max = max(lengths)
+        t_pad = -(-t_max // c) * c
+        stack = lambda arrs: np.stack(arrs, axis=-1)
+        shape = Shape(*[jnp.asarray(stack([getattr(s, f) for s in shapes])) for f in Shape._fields])
+
+        def padded(m: Motion):
+            T = len(m.G)
+            pad = t_pad - T
+            G = np.concatenate([m.G, np.repeat(m.G[-1:], pad, 0)])
+            t = np.concatenate([m.t, np.repeat(m.t[-1:], pad, 0)])
+            Ga = np.concatenate([m.Ga[1:], np.zeros((pad,) + m.Ga.shape[1:], np.float32)])
+            ta = np.concatenate([m.ta[1:], np.zeros((pad,) + m.ta.shape[1:], np.float32)])
+            pose = np.concatenate([m.pose, np.repeat(m.pose[-1:], pad, 0)])
+            return G, t, Ga, ta, pose
+
+        pads = [padded(m) for m in motions]
+        inputs = [np.stack([p[k] for p in pads], axis=-1) for k in range(5)]  # (T_pad, ..., N)
+        state = _initial_state(cfg, self.mesh, shape, jnp.asarray(np.stack([m.Ga[0] for m in motions], -1)),
+                               jnp.asarray(np.stack([m.ta[0] for m in motions], -1)))
+        burn = cfg.burn_in
+        for k0 in range(0, t_pad, c):
+            chunk_in = tuple(jnp.asarray(x[k0:k0 + c]) for x in inputs)
+            state, (x, delta) = _run_chunk(cfg, self.mesh, shape, state, chunk_in)
+            bad = np.asarray(state.bad_frame)[:n_real]
+            if (bad >= 0).any():
+                j = int(np.argmax(bad >= 0))
+                vid = int(np.asarray(state.bad_vertex)[j])
+                name = items[j][1].name
+                region = R.region_of_vertex(self.regions, vid)
+                frame = int(bad[j]) - burn
+                when = f"frame {frame}" + (" (in the burn-in before frame 0)" if frame < 0 else "")
+                raise NumericalError(f"simulation blew up in sequence {name} at {when} "
+                                     f"in region {region} (vertex {vid}): non-finite or "
+                                     f"|u'| > {cfg.max_speed} m/s; raise substeps or check the motion")
+            x = np.asarray(x)
+            delta = np.asarray(delta)
+            for j, (job_id, _) in enumerate(items):
+                lo, hi = max(k0, burn), min(k0 + c, lengths[j])
+                if hi > lo:
+                    yield Chunk(job_id, lo - burn, np.ascontiguousarray(x[lo - k0:hi - k0, ..., j]),
+                                np.ascontiguousarray(delta[lo - k0:hi - k0, ..., j]))
+        strain = np.asarray(state.strain_hits)
+        contact = np.asarray(state.contact_hits)
+        peak = np.asarray(state.peak)
+        for j, (job_id, _) in enumerate(items):
+            # Counters ran over the padded tail too, but there the motion is frozen and nothing binds.
+            soft_frames = max(float(np.asarray(shapes[j].soft).sum()) * lengths[j], 1.0)
+            yield Done(job_id, {"frames": lengths[j] - burn, "substeps": cfg.substeps,
+                                "strain_limit_fraction": float(strain[j]) / soft_frames,
+                                "contact_fraction": float(contact[j]) / soft_frames,
+                                "peak_displacement_m": float(peak[j])})
+
+    def simulate_one(self, job: Job) -> SimResult:
+        """One sequence, whole arrays in memory (tests, small runs)."""
+        vs, ds, stats = [], [], {}
+        for ev in self.stream([job]):
+            if isinstance(ev, Chunk):
+                vs.append(ev.vertices)
+                ds.append(ev.offsets)
+            else:
+                stats = ev.stats
+        V = self.body.num_vertices
+        cat = lambda a: np.concatenate(a) if a else np.zeros((0, V, 3), np.float32)
+        return SimResult(cat(vs), cat(ds), stats)
+
+
+class SimResult(NamedTuple):
+    """vertices (T, V, 3) simulated surface; offsets (T, V, 3) rest-space Delta (the input's frames)."""
+
+    vertices: np.ndarray
+    offsets: np.ndarray
+    stats: dict
+
+
+def simulate(body, beta, theta, trans, params: R.TissueParams | None = None, config: SimConfig = SimConfig(),
+             name: str = "sequence", regions: R.Regions | None = None) -> SimResult:
+    """Simulate one sequence: beta (B,), theta (T, K, 3), trans (T, 3) at config.fps -> SimResult."""
+    sim = Simulator(body, config, batch=1, regions=regions)
+    return sim.simulate_one(Job(name, np.asarray(beta, np.float32), theta, trans, params))
