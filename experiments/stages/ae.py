@@ -125,7 +125,9 @@ def figure(table, path) -> None:
     axes[0].set_ylabel("mean vertex error (mm)")
     axes[0].legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    from jsoft.viz.render import save_figure
+
+    save_figure(path, fig, dpi=120)
     plt.close(fig)
 
 

@@ -228,19 +228,19 @@ def plot_speed(curves: dict, path: Path) -> None:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=130)
+    from jsoft.viz.render import save_figure
+
+    save_figure(path, fig, dpi=130)
     plt.close(fig)
 
 
 def render_clips(model_params, body, clips, frames: int, gif_frames: int, out: Path) -> dict:
     """Figure-8 style frames (new motion, new subject) and a GIF of a heavy and a thin body running."""
-    from PIL import Image
-
     from experiments.common import clip_files, mocap_folder
     from jsoft import api
     from jsoft.body import skin
     from jsoft.motion import load_bvh, resample, retarget
-    from jsoft.viz.render import colormap, render, save_png, tile
+    from jsoft.viz.render import colormap, render, save_gif, save_png, tile
 
     shapes = {"heavy (beta1 = -2)": -2.0, "thin (beta1 = +0.5)": 0.5}
     files = {p.name.split(".")[0]: p for p in clip_files(mocap_folder())}
@@ -277,8 +277,8 @@ def render_clips(model_params, body, clips, frames: int, gif_frames: int, out: P
             for f in range(n):
                 row = [render(p[f] - np.array([tr[f][0], 0, tr[f][2]]), faces, colors=colormap(m[f], 0.0, 30.0),
                               view="side", size=(200, 260)) for p, m, tr in strips.values()]
-                gif.append(Image.fromarray(np.concatenate(row, axis=1)))
-            gif[0].save(out / f"{clip}_heavy_thin.gif", save_all=True, append_images=gif[1:], duration=int(1000 / 30), loop=0)
+                gif.append(np.concatenate(row, axis=1))
+            save_gif(out / f"{clip}_heavy_thin.gif", gif, 30.0)
             written[f"{clip}_gif"] = f"renders/{clip}_heavy_thin.gif"
     return written
 

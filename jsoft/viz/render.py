@@ -11,9 +11,12 @@ Every face is rasterised in one vectorised pass: a 7k-face mesh at 512 x 512 tak
 """
 from __future__ import annotations
 
+import io
 import os
 
 import numpy as np
+
+from jsoft.checkpoint import write_bytes
 
 # Camera yaw in degrees about +Y; 0 looks at the front (+Z) of a body, 90 at its left side (+X).
 VIEWS = {"front": 0.0, "left": 90.0, "back": 180.0, "right": -90.0, "side": -90.0}
@@ -206,4 +209,23 @@ def save_png(path, image) -> None:
     folder = os.path.dirname(path)
     if folder:
         os.makedirs(folder, exist_ok=True)
-    Image.fromarray(np.asarray(image, np.uint8)).save(path, optimize=True)
+    buf = io.BytesIO()
+    Image.fromarray(np.asarray(image, np.uint8)).save(buf, format="PNG", optimize=True)
+    write_bytes(path, buf.getvalue())  # atomic: a killed run never leaves a torn PNG
+
+
+def save_figure(path, fig, **kwargs) -> None:
+    """Write a matplotlib figure atomically (PNG unless kwargs say otherwise)."""
+    buf = io.BytesIO()
+    fig.savefig(buf, format=kwargs.pop("format", "png"), **kwargs)
+    write_bytes(path, buf.getvalue())
+
+
+def save_gif(path, frames, fps: float) -> None:
+    """Write uint8 (H, W, 3) frames as a looping GIF at fps, atomically."""
+    from PIL import Image
+
+    images = [Image.fromarray(np.asarray(f, np.uint8)) for f in frames]
+    buf = io.BytesIO()
+    images[0].save(buf, format="GIF", save_all=True, append_images=images[1:], duration=int(round(1000 / fps)), loop=0)
+    write_bytes(path, buf.getvalue())
