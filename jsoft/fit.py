@@ -4,36 +4,52 @@ SoftSMPL Sec. 4.2: for each mesh S_t of a sequence solve argmin_{beta, theta} ||
 beta on the first frame(s) and then theta (and the root translation) per frame with beta fixed, and take
 the soft-tissue part Delta_t = W^-1(S_t, theta_t) - T - Bp(theta_t) - Bs(beta) (Eq. 3).
 
+    res = fit_sequence(body, meshes)            # meshes (T, V, 3) metres, any placement and heading
+    res.beta, res.theta, res.trans, res.offsets, res.residual_mm, res.status, res.flagged
+
 The pipeline of `fit_sequence`:
-1. Closed-form start: a weighted Kabsch (Procrustes) fit of each joint's rigid motion from the vertices it
-   skins, so a mesh may sit anywhere in space with any heading (upside down too); local rotations follow
-   from the global ones down the tree.
-2. Shape: LM over (beta, pose, translation) of the first `shape_frames` frames jointly.
-3. Pose: LM over (pose, translation) per frame, beta fixed. The unknown is a DELTA from the start
-   rotation, R_k = R0_k exp(delta_k), in milliradians and millimetres, so that it is near zero and has no
-   axis-angle wrap-around. Residuals are in micrometres: optimistix' trust region starts at damping
-   lambda = 1 (in y units), and with these units J^T J is ~1e4-1e6 on its diagonal, so the first steps
-   are nearly Gauss-Newton steps instead of crawling (with mm residuals a warm-started frame took ~12
-   steps).
-   The Jacobian of the posed vertices is analytic (a `jax.custom_jvp`): an infinitesimal rotation of joint
-   k turns every point that joint k's subtree carries about the posed joint p_k, so column k is
-   -[S_ik - c_ik p_k]_x G_k Jr(delta_k), with S_ik the skinning-weighted sum of those points. Autodiff
-   would run ~3K forward passes per Jacobian instead.
-   Only a stratified vertex subset (`pose_vertices`) enters the solve; the full mesh is used for the
-   reported residual and the offsets.
-4. Check: frames whose solve failed, or whose residual is non-finite or far above the sequence median,
-   are retried from other starts; what still fails is flagged (never silently NaN).
+1. Closed-form start (`kabsch_start`): a weighted Kabsch fit of each joint's rigid motion from the
+   vertices it skins; local rotations follow down the tree. Global alignment comes with it, so a mesh
+   may sit anywhere in space with any heading (upside down too).
+2. Shape: LM over (beta, pose, translation) of the first frame (the paper's choice); with
+   `shape_frames` > 1, then rounds of poses of all shape frames / beta over all of them.
+3. Pose: LM over (pose, translation) per frame with beta fixed, each frame warm-started from a
+   constant-velocity extrapolation of the last two solutions inside one `lax.scan` per chunk of frames.
+4. Full-mesh residual and offsets (Eq. 3, `jsoft.body.offsets_from_mesh`) with the exact weights.
+5. Check: frames whose solve failed, or whose residual is non-finite or far above the sequence median,
+   are retried from three other starts; what still fails is flagged (never silently NaN).
+
+What made it fast (default body: 3436 vertices, 31 joints; 2 shared CPU cores; details in the report
+of issue 6): ~280 ms per frame naive -> ~18 ms per frame (~57 frames/s).
+- An analytic pose Jacobian (`jax.custom_jvp` of the posed vertices): rotating joint k by omega turns
+  every point its subtree carries about the posed joint p_k, so d x_i = sum_k (G_k omega_k) x (S_ik -
+  c_ik p_k), S_ik the skinning-weighted sum of those points; pose correctives are differentiated in
+  closed form too. 14x cheaper than forward-mode autodiff (which pushes 96 tangents through LBS), and
+  flattened to one (3N, 3K) matrix because lineax materialises it by pushing unit tangents through the
+  JVP (a plain matmul is ~2.5x faster than the 4-D contraction).
+- The unknown is a delta from the warm start, R_k = R0_k exp(delta_k), in mrad and mm, and the residual
+  is in micrometres: optimistix' trust region starts at damping 1 in these units, small next to J^T J,
+  so steps are Gauss-Newton steps at once (with mm residuals a warm-started frame took ~12 steps, ~4 now).
+- A trust region whose ratio test tolerates the float32 rounding of the loss (`_TrustRegion`), and
+  frames moved to their centroid before the solve: near the optimum the plain test rejected the final,
+  tiny step over and over (~10 wasted Jacobians per frame).
+- A stratified subset of 512 vertices in the pose solve (the cost is ~3N x 96^2 per step; 1024 halved
+  the speed for no accuracy gain) and sparse skinning weights (a gather of the <= 7 nonzero weights).
+- Measured strategy choice: warm-started scan 57 frames/s (5.6 steps); independent closed-form starts
+  (`strategy="kabsch"`, frames one after another) as fast but 6.8 steps; chunks vmapped from the
+  previous chunk's last frame 6.6 frames/s (19 steps: far starts, and a vmapped LM runs every lane for
+  the slowest lane's steps and both branches of its accept test).
 
 Units: bodies and meshes in metres; inside the solver, micrometres (residuals) and milliradians /
-millimetres (unknowns); residuals are reported in mm. Only optimistix' `LevenbergMarquardt` with `lx.Normal(lx.Cholesky())`
-is used (pinned set: jax 0.10.2, equinox 0.13.8, lineax 0.1.1, optimistix 0.1.0).
+millimetres (unknowns); residuals are reported in mm. Only optimistix' `LevenbergMarquardt` with
+`lx.Normal(lx.Cholesky())` is used (pinned set: jax 0.10.2, equinox 0.13.8, lineax 0.1.1, optimistix 0.1.0).
 """
 from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Callable
 from functools import partial
-from typing import Callable
 
 import equinox as eqx
 import jax
@@ -59,8 +75,8 @@ class FitOptions:
     pose_vertices     how many vertices enter the pose solve (stratified by dominant joint); 0 = all
     shape_frames      how many frames (evenly spread over the sequence, first included) fix beta: the
                       first frame with its pose (the paper), then shape_rounds rounds of poses of all
-                      shape frames / beta over all of them
-    strategy          "scan": each frame warm-started from the previous frame's solution (lax.scan);
+                      shape frames / beta over all of them (shape_rounds)
+    strategy          "scan": each frame warm-started from the last solutions (lax.scan; the default);
                       "kabsch": each frame from its own closed-form start (frames independent);
                       "chunk": frames vmapped in chunks, each started from the previous chunk's last frame
     chunk             frames per compiled call (and per progress update)
@@ -98,8 +114,11 @@ class FitOptions:
     def __post_init__(self):
         if self.strategy not in ("scan", "kabsch", "chunk"):
             raise ValueError(f"unknown fit strategy {self.strategy!r} (expected scan, kabsch or chunk)")
-        if self.chunk < 1 or self.max_steps < 2 or self.shape_max_steps < 2 or self.shape_frames < 1:
-            raise ValueError("fit options: chunk >= 1, max_steps >= 2, shape_max_steps >= 2, shape_frames >= 1")
+        if self.chunk < 1 or self.max_steps < 2 or self.shape_max_steps < 2 or self.shape_frames < 1 or self.shape_rounds < 0:
+            raise ValueError("fit options: chunk >= 1, max_steps >= 2, shape_max_steps >= 2, shape_frames >= 1, "
+                             "shape_rounds >= 0 expected")
+        if self.atol <= 0 or self.rtol < 0 or self.pose_prior < 0 or self.flag_factor < 1 or self.flag_floor_mm < 0:
+            raise ValueError("fit options: atol > 0, rtol >= 0, pose_prior >= 0, flag_factor >= 1, flag_floor_mm >= 0 expected")
 
 
 @dataclasses.dataclass
@@ -201,7 +220,7 @@ def select_vertices(body: Body, n: int, min_per_joint: int = 8) -> np.ndarray:
         ids = np.flatnonzero(dom == j)
         if len(ids) == 0:
             continue
-        m = min(len(ids), max(min_per_joint, int(round(n * len(ids) / v))))
+        m = min(len(ids), max(min_per_joint, round(n * len(ids) / v)))
         chosen.append(ids[_farthest_points(pts[ids], m)])
     return np.sort(np.concatenate(chosen))
 
@@ -673,7 +692,7 @@ def fit_sequence(body: Body, meshes, *, beta=None, options: FitOptions | None = 
         rig = make_rig(body, vertices, opt.weight_tol, vertex_weights)
     elif vertices is None:
         raise ValueError("fit_sequence: pass the vertex ids of a prepared rig")
-    kw = dict(atol=opt.atol, rtol=opt.rtol)
+    kw = {"atol": opt.atol, "rtol": opt.rtol}
     finite = np.isfinite(meshes).all(axis=(1, 2))
     if not finite.any():
         raise InputError(name, "no frame has finite vertex positions")
@@ -788,7 +807,7 @@ def _retry(body, rig, beta, meshes, targets, suspect, rot, theta, trans, residua
     the rest pose aligned by the root's Kabsch fit) and keep the best finite result. Updates in place.
     Few frames fail, so the calls are small and run the frames one after another."""
     ids = np.flatnonzero(suspect)
-    kw = dict(max_steps=opt.max_steps, atol=opt.atol, rtol=opt.rtol)
+    kw = {"max_steps": opt.max_steps, "atol": opt.atol, "rtol": opt.rtol}
     r_k, t_k = (np.asarray(x) for x in kabsch_starts(rig, beta, jnp.asarray(targets[ids])))
     back = np.maximum(ids - 2, 0)
     rest_rot = np.broadcast_to(np.eye(3, dtype=np.float32), r_k.shape).copy()
@@ -857,8 +876,8 @@ def synthetic_sequence(body: Body, frames: int = 120, *, seed: int = 0, fps: flo
             wave = np.sin(2 * np.pi * rng.uniform(2, 5) * t + rng.uniform(0, 2 * np.pi))
             offsets += wave[:, None, None] * bump[None, :, None] * normals[None]
         offsets *= offsets_mm * 1e-3 / max(np.linalg.norm(offsets, axis=-1).max(), 1e-12)
-    f32 = lambda a: np.asarray(a, np.float32)  # noqa: E731
-    meshes = np.asarray(lbs.skin(body, f32(beta), f32(theta), f32(trans), f32(offsets)))
+    f32 = lambda a: np.asarray(a, np.float32)
+    meshes = np.asarray(jax.jit(lbs.skin)(body, f32(beta), f32(theta), f32(trans), f32(offsets)))
     if noise_mm > 0:
         meshes = meshes + rng.normal(size=meshes.shape) * noise_mm * 1e-3
     return {"meshes": f32(meshes), "beta": f32(beta), "theta": f32(theta), "trans": f32(trans), "offsets": f32(offsets)}
@@ -913,6 +932,8 @@ def evaluate(body: Body, result: FitResult, truth: dict, *, span_frames: int = 8
     `span_frames` evenly spaced frames.
     """
     keep = ~result.flagged
+    if not keep.any():
+        return {"frames": 0, "flagged_frames": int(result.flagged.sum())}
     out = {"frames": int(keep.sum()), "flagged_frames": int(result.flagged.sum()),
            "residual_mm_mean": float(np.nanmean(result.residual_mm[keep])),
            "beta_error_mean": float(np.mean(np.abs(result.beta - truth["beta"]))),
@@ -931,14 +952,14 @@ def evaluate(body: Body, result: FitResult, truth: dict, *, span_frames: int = 8
         out["offset_error_mm_p99"] = float(np.percentile(np.linalg.norm(err, axis=-1), 99) * 1e3)
         energy = float(np.sum(d_true.astype(np.float64) ** 2))
         out["absorbed_fraction"] = float(np.sum(err.astype(np.float64) ** 2) / energy) if energy > 0 else 0.0
-        if energy > 0:
+        if energy > 0 and span_frames > 0:
             ids = np.flatnonzero(keep)[np.unique(np.linspace(0, keep.sum() - 1, min(span_frames, keep.sum())).round().astype(int))]
             fr = [float(project_out_rig(body, jnp.asarray(truth["beta"]), jnp.asarray(truth["theta"][i]),
                                         jnp.asarray(truth["trans"][i]), jnp.asarray(truth["offsets"][i]))[1]) for i in ids]
             out["rig_span_fraction"] = float(np.mean(fr))
         regions = {}
         for name, ids in regions_by_joint(body).items():
-            regions[name] = {"vertices": int(len(ids)),
+            regions[name] = {"vertices": len(ids),
                              "offset_true_mm": float(np.linalg.norm(d_true[:, ids], axis=-1).mean() * 1e3),
                              "offset_error_mm": float(np.linalg.norm(err[:, ids], axis=-1).mean() * 1e3)}
         out["regions"] = regions
@@ -952,12 +973,13 @@ def geodesic(r1, r2):
 
 
 def benchmark(body: Body | None = None, frames: int = 256, *, options: FitOptions | None = None, seed: int = 0,
-              noise_mm: float = 1.0, offsets_mm: float = 20.0) -> dict:
+              noise_mm: float = 1.0, offsets_mm: float = 20.0, soft_weight: float = 1.0) -> dict:
     """Frames fitted per second on `body` (default: the embedded default body), after compilation.
 
-    Fits one synthetic sequence twice: the first call's extra time is the compile time, the second gives
-    the throughput (shape solve, pose solves, full-mesh residual and offsets, checks: everything
-    `fit_sequence` does). Not a test: timings depend on the machine and its load.
+    Fits one synthetic sequence (1 mm noise, 20 mm soft bulges) twice: the first call's extra time is the
+    compile time, the second gives the throughput (shape solve, pose solves, full-mesh residual and
+    offsets, checks: everything `fit_sequence` does). soft_weight < 1 weights soft-region vertices as the
+    fit stage does. Not a test: timings depend on the machine and its load.
     """
     if body is None:
         from jsoft.body import default
@@ -965,11 +987,12 @@ def benchmark(body: Body | None = None, frames: int = 256, *, options: FitOption
         body = default()
     opt = options or FitOptions()
     seq = synthetic_sequence(body, frames, seed=seed, noise_mm=noise_mm, offsets_mm=offsets_mm)
+    weights = soft_weights(body, soft_weight) if soft_weight < 1.0 else None
     t0 = time.perf_counter()
-    fit_sequence(body, seq["meshes"], options=opt)
+    fit_sequence(body, seq["meshes"], options=opt, vertex_weights=weights)
     first = time.perf_counter() - t0
     t0 = time.perf_counter()
-    res = fit_sequence(body, seq["meshes"], options=opt)
+    res = fit_sequence(body, seq["meshes"], options=opt, vertex_weights=weights)
     second = time.perf_counter() - t0
     acc = evaluate(body, res, seq, span_frames=0)
     return {"frames": frames, "frames_per_s": frames / second, "ms_per_frame": 1e3 * second / frames,

@@ -124,3 +124,17 @@ def test_noise_and_soft_tissue_accuracy(body):
     res = fit.fit_sequence(body, noisy, beta=s["beta"], options=OPT)
     assert 1.0 < np.mean(res.residual_mm) < 2.0  # E|n| = 1.6 mm for 1 mm isotropic noise
     assert not res.flagged.any()
+
+
+def test_body_loaded_from_an_smpl_pickle(tmp_path):
+    """Any Body works, e.g. one read from an SMPL-layout .pkl (its rig unknown to the region painter, so
+    soft weighting falls back to uniform weights)."""
+    from smpl_files import write_smpl_pkl
+
+    write_smpl_pkl(tmp_path / "model.pkl")
+    body = jb.load(tmp_path / "model.pkl")
+    s = fit.synthetic_sequence(body, T, seed=7)
+    weights = fit.soft_weights(body, 0.1)
+    res = fit.fit_sequence(body, s["meshes"], options=OPT, vertex_weights=weights)
+    assert res.residual_mm.max() < 0.05 and not res.flagged.any()
+    np.testing.assert_allclose(res.beta, s["beta"], atol=5e-3)

@@ -10,7 +10,9 @@ import numpy as np
 DEFAULTS = {
     "data": {
         # Subjects: beta[0] ~ stature (short bodies look female, tall ones male), beta[1] ~ fat (negative =
-        # heavier); the other components are drawn from N(0, 0.5^2) with the run seed.
+        # heavier); the other components are drawn from N(0, 0.5^2) with the run seed. Training has the
+        # heavy (beta[1] = -2.0, phi ~ +1.5) and thin (+2.5, phi ~ -2.2) extremes, test the heaviest (-2.5).
+        # splits.json records each subject's fatness phi and breast score (0 flat chest .. 1 female).
         "train_subjects": [[-1.0, -2.0], [1.0, -1.4], [-0.6, -0.8], [0.8, -0.3], [-1.2, 0.2], [1.2, 0.5],
                            [-0.3, 0.9], [0.4, 2.5]],
         "test_subjects": [[-0.8, -2.5], [0.9, -1.0], [-0.4, 0.4], [1.1, 1.6]],
@@ -24,8 +26,8 @@ DEFAULTS = {
         "test_body_train_motions": 2,  # training motions each test subject performs (new body, known motion)
         "test_body_new_motions": 2,  # held-out motions each test subject performs (new body and motion)
         "new_motion_subjects": 2,  # training subjects that perform each held-out motion (new motion)
-        "max_frames": 480,  # frames per sequence at 60 fps, after burn-in
-        "burn_in": 30,
+        "max_frames": 480,  # frames per sequence at 60 fps (clips are cut to this length)
+        "burn_in": 30,  # lead-in frames the simulator adds before frame 0 and drops (no clip frame is lost)
         "substeps": 6,
         "batch": 8,  # sequences simulated together
         "renders": 3,  # frames rendered for the heaviest and the thinnest subject
@@ -208,7 +210,7 @@ def _simulate(args, cfg, run_dir, body, files, subjects, splits, names, config, 
     from experiments.common import Timer
     from jsoft.data.dyna import DynaFile, write_dyna
     from jsoft.data.store import write_splits, write_truth
-    from jsoft.files import read_npz, save_npz
+    from jsoft.files import read_npz, save_npz, write_text
     from jsoft.sim import Chunk, Job, Simulator
 
     d = cfg["data"]
@@ -267,7 +269,7 @@ def _simulate(args, cfg, run_dir, body, files, subjects, splits, names, config, 
                "simulate_s": t_sim.s, "simulated_frames": frames_total, "substeps": config.substeps,
                "frames_per_s": frames_total / max(t_sim.s, 1e-9), "write_s": t_write.s, "renders": renders,
                "strain_limit_fraction": float(np.mean(strain)) if strain else None}
-    (out / "summary.json").write_text(json.dumps({k: v for k, v in summary.items() if k != "sequences"}, indent=2))
+    write_text(out / "summary.json", json.dumps({k: v for k, v in summary.items() if k != "sequences"}, indent=2))
     print(f"data: {summary['frames']} frames in {len(names)} sequences ({frames_total} simulated in {t_sim.s:.0f} s, "
           f"{summary['frames_per_s']:.0f} frames/s)")
     return summary

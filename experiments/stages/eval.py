@@ -142,7 +142,6 @@ def speed_curves(run, body, models: dict, names, beta1, frames: int, batch: int 
     from jsoft.metrics import offset_speed_mm_s
     from jsoft.sim import Job, SimConfig, Simulator
 
-    burn = 30
     motions = {}
     for name in names:
         t = read_truth(run, name)
@@ -151,14 +150,12 @@ def speed_curves(run, body, models: dict, names, beta1, frames: int, batch: int 
     for i, b1 in enumerate(beta1):
         beta = np.zeros(body.num_betas, np.float32)
         beta[1] = b1
-        for name, (th, tr) in motions.items():
-            pad_th = np.concatenate([np.repeat(th[:1], burn, 0), th])
-            pad_tr = np.concatenate([np.repeat(tr[:1], burn, 0), tr])
-            jobs.append(Job(f"{name}@beta1={b1}", beta, pad_th, pad_tr))
+        for name, (th, tr) in motions.items():  # the simulator adds its own burn-in before frame 0
+            jobs.append(Job(f"{name}@beta1={b1}", beta, th, tr))
             keys.append((i, name, beta))
     truth = {}
     chunks: dict[int, list] = {}
-    for ev in Simulator(body, SimConfig(burn_in=burn), batch=batch).stream(jobs):
+    for ev in Simulator(body, SimConfig(), batch=batch).stream(jobs):
         if hasattr(ev, "offsets"):
             chunks.setdefault(ev.job, []).append(ev)
         else:

@@ -60,6 +60,12 @@ def _mean(rows, key):
     return float(np.mean(vals)) if vals else None
 
 
+def _throughput(times):
+    after = times[1:] if len(times) > 1 else times
+    frames, seconds = sum(n for n, _ in after), sum(t for _, t in after)
+    return frames / seconds if seconds > 0 else None
+
+
 def _fingerprint(f: dict, body) -> str:
     """What a stored fit depends on besides its meshes: the options, the soft weighting, the body."""
     keys = [fl.name for fl in dataclasses.fields(FitOptions)] + ["soft_weight"]
@@ -71,7 +77,7 @@ def _result_from_store(stored: dict, options: FitOptions):
     from jsoft import fit as fitlib
 
     n = len(stored["theta"])
-    get = lambda k, default: stored[k] if k in stored else default  # noqa: E731
+    get = stored.get
     return fitlib.FitResult(
         beta=stored["beta"], theta=stored["theta"], trans=stored["trans"], offsets=stored["offsets"],
         residual_mm=get("residual_mm", np.full(n, np.nan, np.float32)),
@@ -83,7 +89,14 @@ def _result_from_store(stored: dict, options: FitOptions):
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from experiments.common import Timer, load_body, require, setup, update_metrics, write_text
+    from experiments.common import (
+        Timer,
+        load_body,
+        require,
+        setup,
+        update_metrics,
+        write_text,
+    )
     from jsoft import fit as fitlib
     from jsoft.data.dyna import DynaFile
     from jsoft.data.store import fit_path, read_fit, read_truth, write_fit
@@ -100,7 +113,7 @@ def run(args: argparse.Namespace) -> int:
     rig = fitlib.make_rig(body, vertices, options.weight_tol, weights)  # one rig (and one compile) for all
     fingerprint = _fingerprint(f, body)
     has_truth = (run_dir / "data" / "truth").exists() and not f["data"]
-    rows, fit_s, fitted_frames = [], 0.0, 0
+    rows, times = [], []  # times: (frames, seconds) of each sequence fitted now
     with DynaFile(h5) as dyna:
         names = dyna.names
         if dyna.num_vertices and dyna.num_vertices != body.num_vertices:  # else fit_sequence checks each one
@@ -127,15 +140,14 @@ def run(args: argparse.Namespace) -> int:
                     with Timer() as t:
                         res = fitlib.fit_sequence(body, meshes, options=options, rig=rig, vertices=vertices,
                                                   name=f"{h5}:{name}", progress=bar.update)
-                    fit_s += t.s
-                    fitted_frames += len(meshes)
+                    times.append((len(meshes), t.s))
                     write_fit(run_dir, name, {**res.arrays(), "shape_steps": np.asarray(res.shape_steps),
                                               "shape_status": np.asarray(res.shape_status),
                                               "timing_s": np.asarray(t.s), "fingerprint": np.asarray(fingerprint)})
                 stored = read_fit(run_dir, name)
                 res = _result_from_store(stored, options)
                 ok = ~res.flagged
-                row = {"name": name, "frames": int(len(res.theta)), "failed_frames": res.failed_frames,
+                row = {"name": name, "frames": len(res.theta), "failed_frames": res.failed_frames,
                        "max_steps_frames": int((res.status == fitlib.MAX_STEPS).sum()),
                        "steps_mean": float(res.steps.mean()),
                        "residual_mm_mean": float(np.nanmean(res.residual_mm[ok])) if ok.any() else None}
@@ -173,8 +185,10 @@ def run(args: argparse.Namespace) -> int:
         "trans_error_mm_mean": _mean(rows, "trans_error_mm_mean"),
         "absorbed_fraction": _mean(rows, "absorbed_fraction"), "rig_span_fraction": _mean(rows, "rig_span_fraction"),
         "steps_mean": _mean(rows, "steps_mean"),
-        # Throughput of the sequences fitted by this invocation (compile time included; None if all reused).
-        "frames_per_s": fitted_frames / fit_s if fit_s > 0 else None, "fit_s": fit_s,
+        # Throughput of the sequences fitted by this invocation after the first (whose time includes the
+        # compilation; it is counted when it is the only one); None when every fit was reused.
+        "frames_per_s": _throughput(times), "fit_s": float(sum(t for _, t in times)),
+        "first_sequence_s": times[0][1] if times else None,
         "soft_weight": f["soft_weight"],
         "noise": {"noise_mm": f["noise_mm"], "sequences": [r["name"] for r in noisy],
                   "residual_mm_mean": _mean(noisy, "residual_mm_mean"),
@@ -187,7 +201,7 @@ def run(args: argparse.Namespace) -> int:
     (run_dir / "fit").mkdir(exist_ok=True)
     write_text(run_dir / "fit" / "summary.json", json.dumps(summary, indent=2))
     update_metrics(run_dir, "fit", {k: v for k, v in summary.items() if k not in ("per_sequence", "regions")})
-    fmt = lambda v: "n/a" if v is None else f"{v:.2f}"  # noqa: E731
+    fmt = lambda v: "n/a" if v is None else f"{v:.2f}"
     print(f"fit: {summary['frames']} frames, residual {fmt(summary['residual_mm_mean'])} mm, offset error "
           f"{fmt(summary['offset_error_mm_mean'])} mm (offsets {fmt(summary['offset_true_mm_mean'])} mm), "
           f"{summary['failed_frames']} flagged, {fmt(summary['frames_per_s'])} frames/s")

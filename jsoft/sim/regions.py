@@ -44,7 +44,7 @@ class RegionDesign(NamedTuple):
 
 
 REGIONS: dict[str, RegionDesign] = {
-    "breasts": RegionDesign(3.0, 0.12, 0.045, 0.35),  # female design; blended to "chest" by prominence
+    "breasts": RegionDesign(2.8, 0.12, 0.048, 0.35),  # female design; blended to "chest" by prominence
     "belly": RegionDesign(5.0, 0.15, 0.030, 0.35),  # frequencies in the upper half of the note's ranges:
     "flanks": RegionDesign(5.5, 0.15, 0.025, 0.35),  # mid-range values made walking peaks (p99) of average
     "buttocks": RegionDesign(5.5, 0.17, 0.035, 0.35),  # bodies 11-15 mm, above the 2-10 mm target

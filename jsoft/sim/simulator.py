@@ -103,17 +103,15 @@ class SimConfig:
 class Mesh(NamedTuple):
     """Shape-independent arrays of one body (shared by every sequence of a batch).
 
-    weights (V, K); nb (V, D) int32 neighbour ids (padding points at the vertex itself);
-    lap_w (V, D) 1/m^2 Laplacian weights (4 / D_i) / |e_ij|^2, 0 on padding; lap_sum (V,) their row sums;
-    avg_w (V, D) 1 / D_i on real neighbours (the neighbour mean); edge_len (V,) mean edge length, m;
-    posedirs (V, 3, P) or (V, 3, 0) when the body has no pose correctives.
+    weights (V, K); nb (V, D) int32 neighbour ids (padding points at the vertex itself); real (V, D)
+    1 on real neighbours, 0 on padding; inv_e2 (V, D) 1 / |e_ij|^2 (1/m^2, template edge lengths, 0 on
+    padding); edge_len (V,) mean edge length, m; posedirs (V, 3, P), or (V, 3, 0) without correctives.
     """
 
     weights: jax.Array
     nb: jax.Array
-    lap_w: jax.Array
-    lap_sum: jax.Array
-    avg_w: jax.Array
+    real: jax.Array
+    inv_e2: jax.Array
     edge_len: jax.Array
     posedirs: jax.Array
 
@@ -163,14 +161,11 @@ def mesh_arrays(body) -> Mesh:
     v = np.asarray(body.template, np.float64)
     idx, mask = neighbours(body.faces, len(v))
     e = np.linalg.norm(v[idx] - v[:, None, :], axis=-1)
-    deg = np.maximum(mask.sum(1, keepdims=True), 1)
-    lap_w = np.where(mask, (4.0 / deg) / np.maximum(e, 1e-6) ** 2, 0.0)
-    avg_w = np.where(mask, 1.0 / deg, 0.0)
-    edge_len = (np.where(mask, e, 0.0).sum(1) / deg[:, 0])
+    inv_e2 = np.where(mask, 1.0 / np.maximum(e, 1e-6) ** 2, 0.0)
+    edge_len = np.where(mask, e, 0.0).sum(1) / np.maximum(mask.sum(1), 1)
     pd = np.asarray(body.posedirs, np.float32) if has_pose_correctives(body) else np.zeros((len(v), 3, 0), np.float32)
-    return Mesh(jnp.asarray(body.weights, jnp.float32), jnp.asarray(idx), jnp.asarray(lap_w, jnp.float32),
-                jnp.asarray(lap_w.sum(1), jnp.float32), jnp.asarray(avg_w, jnp.float32),
-                jnp.asarray(edge_len, jnp.float32), jnp.asarray(pd))
+    return Mesh(jnp.asarray(body.weights, jnp.float32), jnp.asarray(idx), jnp.asarray(mask, jnp.float32),
+                jnp.asarray(inv_e2, jnp.float32), jnp.asarray(edge_len, jnp.float32), jnp.asarray(pd))
 
 
 def shape_arrays(body, beta, params: R.TissueParams, mesh: Mesh, config: SimConfig) -> Shape:
@@ -183,11 +178,11 @@ def shape_arrays(body, beta, params: R.TissueParams, mesh: Mesh, config: SimConf
     omega = 2 * np.pi * f
     d = np.maximum(config.hardening_onset * h, 1e-6)
     l_eff = np.minimum(config.coupling_length, config.coupling_cap * np.asarray(mesh.edge_len, np.float64))
-    nb = np.asarray(mesh.nb)
-    nb_soft = soft[nb] * (np.asarray(mesh.avg_w) > 0)  # (V, D) real, soft neighbours
+    nb_soft = soft[np.asarray(mesh.nb)] * np.asarray(mesh.real)  # (V, D) real neighbours that are soft
     deg = np.maximum(nb_soft.sum(1, keepdims=True), 1.0)
-    base_lap = np.asarray(mesh.lap_w, np.float64) * np.maximum((np.asarray(mesh.avg_w) > 0).sum(1, keepdims=True), 1)
-    lap_w = base_lap * nb_soft / deg  # (4 / D_soft) / |e|^2 over the soft neighbours
+    # Edge-length-weighted Laplacian, (Lap u)_i = (4 / D_i) sum_j (u_j - u_i) / |e_ij|^2 ~ the surface
+    # Laplacian on a fairly regular mesh, whatever its resolution; over soft neighbours only.
+    lap_w = 4.0 * np.asarray(mesh.inv_e2, np.float64) * nb_soft / deg
     avg_w = nb_soft / deg
     f32 = lambda a: np.asarray(a, np.float32)
     return Shape(

@@ -460,20 +460,27 @@ def validate_dataset(run_dir, body, splits: dict, config=None, out_dir=None, plo
             tgt[f"energy_above_15hz_{cat}"] = judged("energy_above_15hz", band_fraction(fr, pw, 15.0))
             spectra[cat] = (fr, pw)
 
-    # Linearity index: the Dyna-style AR(2) with motion inputs, fitted in-sample per subject.
+    # Linearity index: the Dyna-style AR(2) baseline (PCA of the offsets, motion inputs, coefficients
+    # linear in phi) fitted in-sample on the whole dataset; also per subject (no phi terms).
     progress("validate: linearity index (AR(2) in-sample)")
     soft_mask = regions.label != regions.index(R.STIFF)
-    lin = {}
+    offs, feats, phis, owner = [], [], [], []
     for subject, seqs in sorted(by_subject.items()):
-        offs, feats = [], []
         for name in seqs:
             t = read_truth(run_dir, name)
-            offs.append(t["offsets"])
+            offs.append(np.asarray(t["offsets"][:, soft_mask], np.float32))
             feats.append(motion_features(t["theta"], t["trans"], fps))
-        lin[subject] = ar2_residual_fast(offs, feats, soft_mask)
+            phis.append(float(R.fatness(body, t["beta"], stats)))
+            owner.append(subject)
+    every = np.ones(int(soft_mask.sum()), bool)
+    joint = ar2_residual_fast(offs, feats, every, phis=phis)
+    lin = {s: ar2_residual_fast([o for o, w in zip(offs, owner) if w == s], [f for f, w in zip(feats, owner) if w == s], every)
+           for s in sorted(by_subject)}
+    del offs
+    ds["linearity_dyna_style"] = joint
     ds["linearity_per_subject"] = lin
-    lin_mean = float(np.mean([v["residual"] for v in lin.values()]))
-    lin_free = float(np.median([v["residual_free_running"] for v in lin.values()]))
+    lin_mean = float(joint["residual"])
+    lin_free = float(joint["residual_free_running"])
     tgt["linearity_residual"] = judged("linearity_residual", lin_mean)
     tgt["linearity_residual_free_running"] = judged("linearity_residual", lin_free)
 
@@ -721,7 +728,9 @@ def _plots(fig_dir, report, spectra, fat, stop, soft_names) -> None:
     a.legend(fontsize=8)
     a.set_title("damping per region")
     fig.tight_layout()
-    fig.savefig(fig_dir / "data_validation.png", dpi=90)
+    from jsoft.viz.render import save_figure
+
+    save_figure(fig_dir / "data_validation.png", fig, dpi=90)  # atomic: never a half-written figure
     plt.close(fig)
 
 
