@@ -16,7 +16,7 @@ DEFAULTS = {
         "dyna_latent": 50,
         "beta1": [-2.5, -2.0, -1.5, -1.0, -0.5, 0.0, 0.5],
         "speed_sequences": 2,  # test sequences for the speed-vs-beta[1] curve
-        "speed_frames": 300,  # frames of each (after 30 burn-in frames)
+        "speed_frames": 300,  # frames of each (the simulator adds its own burn-in)
         "render_clips": ["01_01", "09_10"],  # new motion + new subject renders (Figure 8)
         "render_frames": 4,
         "gif_frames": 90,
