@@ -112,7 +112,7 @@ def figure(params, body, theta, config, path, frames: int) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from experiments.common import Timer, clip_files, load_body, mocap_folder, update_metrics, read_metrics
+    from experiments.common import Timer, clip_files, load_body, mocap_folder, update_metrics
     from jsoft import api
     from jsoft.models import pose_ae
     from jsoft.train import TrainConfig, fit
