@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from jsoft import checkpoint, train
+from jsoft.body.geometry import face_normals
 from jsoft.errors import ConfigError
 from jsoft.models import pca, soft_ae
 
@@ -135,13 +136,13 @@ def _numpy_normals(v, faces):
 
 def test_loss_terms_match_hand_computation(untrained):
     tri = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]], np.float32)
-    np.testing.assert_allclose(soft_ae._face_normals(tri, np.array([[0, 1, 2]])), [[0, 0, 1]], atol=1e-7)
-    np.testing.assert_allclose(soft_ae._face_normals(tri, np.array([[0, 2, 1]])), [[0, 0, -1]], atol=1e-7)
+    np.testing.assert_allclose(face_normals(tri, np.array([[0, 1, 2]])), [[0, 0, 1]], atol=1e-7)
+    np.testing.assert_allclose(face_normals(tri, np.array([[0, 2, 1]])), [[0, 0, -1]], atol=1e-7)
     n = len(TEST)  # the batch shape of the other tests: no extra compile
     # a zero-area face: zero normal and a finite gradient (a NaN here would stop training)
     line = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0]], np.float32)
-    g = jax.jit(jax.grad(lambda v: jnp.sum(soft_ae._face_normals(v, np.array([[0, 1, 2]])))))(line)
-    assert np.all(np.isfinite(g)) and not np.any(soft_ae._face_normals(line, np.array([[0, 1, 2]])))
+    g = jax.jit(jax.grad(lambda v: jnp.sum(face_normals(v, np.array([[0, 1, 2]])))))(line)
+    assert np.all(np.isfinite(g)) and not np.any(face_normals(line, np.array([[0, 1, 2]])))
     batch = {"delta": TRAIN[:n], "rest": REST_TRAIN[:n]}
     rec = np.asarray(reconstruct(untrained, batch["delta"]))
     surf = np.mean(np.linalg.norm(rec - TRAIN[:n], axis=-1))

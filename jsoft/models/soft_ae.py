@@ -32,6 +32,7 @@ import jax
 import jax.numpy as jnp
 
 from jsoft import nn
+from jsoft.body.geometry import face_normals
 from jsoft.errors import ConfigError
 from jsoft.models import pca as pca_lib
 
@@ -180,24 +181,6 @@ def for_inference(params: dict, dtype=jnp.bfloat16) -> dict:
 # ---------------------------------------------------------------------------------------------
 # loss
 
-def _face_normals(vertices: Array, faces: Array) -> Array:
-    """Unit face normals: vertices (..., V, 3), faces (F, 3) int -> (..., F, 3).
-
-    Private stand-in for `jsoft.body.geometry.face_normals` (to be deduplicated): a zero-area face
-    gets a zero normal and a zero (not NaN) gradient. Dividing by max(|n|, eps) or
-    rsqrt(max(|n|^2, eps)) is not enough: the chain rule multiplies the floor's zero derivative by
-    the huge derivative of the root (inf in float32), which gives NaN; both `where`s are needed.
-    """
-    vertices, faces = jnp.asarray(vertices), jnp.asarray(faces)
-    v0 = vertices[..., faces[:, 0], :]
-    v1 = vertices[..., faces[:, 1], :]
-    v2 = vertices[..., faces[:, 2], :]
-    n = jnp.cross(v1 - v0, v2 - v0)
-    sq = jnp.sum(n * n, axis=-1, keepdims=True)
-    ok = sq > 1e-24  # |n| = 2 x area: only faces below ~1e-12 m^2 count as degenerate
-    return n * jnp.where(ok, jax.lax.rsqrt(jnp.where(ok, sq, 1.0)), 0.0)
-
-
 def _safe_norm(x: Array, axis: int = -1) -> Array:
     """Euclidean norm with a zero (not NaN) gradient at 0."""
     sq = jnp.sum(x * x, axis=axis)
@@ -215,8 +198,8 @@ def normal_error(rest: Array, delta: Array, delta_rec: Array, faces: Array) -> A
 
     rest (..., V, 3) are the unposed shaped vertices T + B_S(beta) carrying the offsets.
     """
-    n_true = _face_normals(rest + delta, faces)
-    n_rec = _face_normals(rest + delta_rec, faces)
+    n_true = face_normals(rest + delta, faces)
+    n_rec = face_normals(rest + delta_rec, faces)
     return jnp.mean(jnp.abs(1.0 - jnp.sum(n_true * n_rec, axis=-1)))
 
 
