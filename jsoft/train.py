@@ -486,7 +486,7 @@ def fit(loss_fn: LossFn, params: Any, data: Any, config: TrainConfig = TrainConf
     validate(params) -> dict of floats, called every `config.validate_every` steps and at the end.
     callback(step, params, record) after every step; returning True stops the run (checkpointed).
     stop_after: stop after this global step (checkpointed), e.g. to split a run in sessions.
-    progress: tqdm bar on stderr; None = only when stderr is a terminal.
+    progress: tqdm bar on stderr; None = a live bar on a terminal, otherwise (a log file) a line every 30 s.
 
     history: loss / epoch / grad_norm per step (index i = step i + 1), terms {name: per step},
     epoch_loss per epoch, val [{"step", ...}], step, steps_per_s and samples_per_s (this session,
@@ -558,10 +558,11 @@ def fit(loss_fn: LossFn, params: Any, data: Any, config: TrainConfig = TrainConf
             history.val.append({"step": step, **_as_float_dict(validate(params), "validate")})
 
     train_fn = _get_step(loss_fn, config, total, optimizer)
-    show = sys.stderr.isatty() if progress is None else progress
+    tty = sys.stderr.isatty()
     from tqdm import tqdm
 
-    bar = tqdm(total=total, initial=step, desc=desc, disable=not show, dynamic_ncols=True, leave=False)
+    bar = tqdm(total=total, initial=step, desc=desc, disable=not (True if progress is None else progress),
+               dynamic_ncols=True, leave=not tty, mininterval=0.1 if tty else 30.0)
     stopped = "done"
     session_steps, session_samples, step_time, compile_s = 0, 0, 0.0, 0.0
     try:
