@@ -33,6 +33,9 @@ def test_stages_write_models_and_metrics(trained):
     metrics = json.loads((run / "metrics.json").read_text())
     assert {r["method"] for r in metrics["ae"]["table"]} == {"pca", "ae"}
     assert metrics["pose"]["mesh_error_mm"] > 0
+    # the pose AE never sees the held-out motions (clips no training sequence performs)
+    assert set(metrics["pose"]["excluded_clips"]) == {"09_06", "02_02", "09_01"}
+    assert not set(metrics["pose"]["clips"]) & {"09_06", "02_02", "09_01"}
     assert metrics["regress"]["transferred_sequences"] > 0  # motion transfer made new sequences
     assert np.isfinite(metrics["regress"]["held_out"]["offsets_mm"])
 

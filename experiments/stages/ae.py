@@ -15,9 +15,14 @@ DEFAULTS = {
         "sizes": [25, 50, 100],  # sizes compared with PCA (Table 1); the run's own size is always trained
         "hidden": 256,
         "units": 2,
+        "pca_dim_factor": 2,  # P = factor x latent PCA directions around the nonlinear core
+        "train_pca": True,
         "dropout": 0.1,
-        "lambda_norm": 1000.0,
-        "epochs": 30,
+        # The paper's 1000 assumes its data's balance of the two terms; on ours (offsets in metres, normal
+        # errors ~3e-4) 1000 makes the normal term ~500x the surface term and training raised the held-out
+        # vertex error of a 25-d code from 0.67 (its PCA start) to 0.85 mm. 1.0 improves both terms.
+        "lambda_norm": 1.0,
+        "epochs": 15,
         "batch_size": 256,
         "learning_rate": 1.0e-4,
         "frame_stride": 2,  # train on every n-th frame (neighbouring frames are nearly identical)
@@ -27,7 +32,7 @@ DEFAULTS = {
 
 def check_config(cfg: dict) -> str | None:
     a = cfg["ae"]
-    for key in ("latent", "hidden", "epochs", "batch_size", "frame_stride"):
+    for key in ("latent", "hidden", "epochs", "batch_size", "frame_stride", "pca_dim_factor"):
         if a[key] < 1:
             return f"'ae.{key}' = {a[key]} (expected at least 1)"
     if any((not isinstance(s, int)) or s < 1 for s in a["sizes"]):
@@ -93,8 +98,9 @@ def train_ae(deltas, subj, rests, faces, a: dict, latent: int, seed: int, ckpt: 
     from jsoft.models import soft_ae
     from jsoft.train import TrainConfig, fit
 
-    config = soft_ae.SoftAEConfig(latent=latent, hidden=a["hidden"], units=a["units"], dropout=a["dropout"],
-                                  lambda_norm=a["lambda_norm"])
+    config = soft_ae.SoftAEConfig(latent=latent, pca_dim=a["pca_dim_factor"] * latent, hidden=a["hidden"],
+                                  units=a["units"], dropout=a["dropout"], lambda_norm=a["lambda_norm"],
+                                  train_pca=a["train_pca"])
     params = soft_ae.init(jax.random.key(seed), config, pca)
     rests_j, faces_j = jnp.asarray(rests), jnp.asarray(faces)
 
@@ -160,7 +166,7 @@ def run(args: argparse.Namespace) -> int:
                 d, s, b = load_offsets(run_dir, names, 1)
                 tests[split] = (d, s, rest_of(body, b))
     print(f"ae: {len(deltas)} training frames, test: " + ", ".join(f"{k} {len(v[0])}" for k, v in tests.items()))
-    width = 2 * max(sizes)
+    width = a["pca_dim_factor"] * max(sizes)
     with Timer() as t_pca:
         pca_full = pca_lib.fit(jnp.asarray(deltas.reshape(len(deltas), -1)), min(width, len(deltas) - 1),
                                key=jax.random.key(cfg["seed"]))

@@ -42,15 +42,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def test_clip_names(run) -> set[str]:
-    """Clip ids of the run's test sequences (from data/splits.json), which pose training must not see."""
+    """Clip ids of the run's held-out motions (from data/splits.json), which pose training must not see.
+
+    Sequences are named '<subject>_<clip>[-mirror]'. A test sequence of a new body on a training motion
+    shares its clip with training sequences, so only clips that no training sequence performs are
+    held out.
+    """
     path = run / "data" / "splits.json"
     if not path.exists():
         return set()
-    splits = json.loads(path.read_text())
-    names = set()
-    for seq in splits.get("sequences", {}).get("test", []):
-        names.add(str(seq).split("/")[-1].replace("_mirror", "").replace("mirror_", ""))
-    return names
+    seqs = json.loads(path.read_text()).get("sequences", {})
+
+    def clips(names):
+        return {str(n).partition("_")[2].removesuffix("-mirror") for n in names}
+
+    return clips(seqs.get("test", [])) - clips(seqs.get("train", []))
 
 
 def collect_poses(body, files, stride: int, exclude: set[str], progress=True):
@@ -65,8 +71,11 @@ def collect_poses(body, files, stride: int, exclude: set[str], progress=True):
         theta, _, _ = retarget(load_bvh(path), body)
         theta = np.asarray(theta, np.float32)[::stride]
         both = np.concatenate([theta, mirror(theta, None, body)[0]])
-        (held if any(clip.startswith(e) for e in exclude) else train).append(both)
-        used.append(clip)
+        if clip in exclude:
+            held.append(both)
+        else:
+            train.append(both)
+            used.append(clip)
     return (np.concatenate(train), np.concatenate(held) if held else None, used)
 
 

@@ -12,13 +12,13 @@ import numpy as np
 
 DEFAULTS = {
     "regress": {
-        "hidden": 256,
-        "epochs": 100,
+        "hidden": 128,  # GRU width (the paper gives none; a step costs 0.65x that of 256 here)
+        "epochs": 40,  # the paper's 100 at batch 10 is ~3 h here with motion transfer
         "batch_size": 16,  # windows per batch
         "learning_rate": 1.0e-3,
         "window": 240,  # frames per training window (4 s at 60 fps)
         "warmup": 30,  # frames at a window's start (mid-sequence) left out of the loss while the state settles
-        "stride": 120,  # step between window starts
+        "stride": 240,  # step between window starts (the last window of a sequence ends at its end)
         "raw_theta": False,  # ablation: raw joint rotations instead of theta_bar
         "transfer": True,  # motion transfer across subjects (SoftSMPL Sec. 5.2)
         "mirror": True,  # left-right mirrored copies of every training sequence
