@@ -28,8 +28,20 @@ def resolve_config_path(path: str | None) -> str | None:
 
 
 def setup(args: argparse.Namespace, stage: str) -> tuple[dict, Path]:
-    """Validated config and the run folder (created; the resolved config written to config.yaml)."""
-    cfg = load_config(resolve_config_path(getattr(args, "config", None)))
+    """Validated config and the run folder (created; the resolved config written to config.yaml).
+
+    Joins the other processes of a multi-host run first (`jsoft.distributed.initialize`: JAX requires it
+    before any computation); one process, the default, is left as it is.
+    """
+    from jsoft import distributed
+    from jsoft.errors import ConfigError
+
+    path = resolve_config_path(getattr(args, "config", None))
+    cfg = load_config(path)
+    try:
+        distributed.initialize(cfg["distributed"])
+    except ConfigError as err:
+        raise ConfigError(path, err.problem, err.expected) from None
     run = Path(args.out) if getattr(args, "out", None) else Path("runs") / cfg["name"]
     run.mkdir(parents=True, exist_ok=True)
     (run / "logs").mkdir(exist_ok=True)

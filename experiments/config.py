@@ -21,8 +21,13 @@ COMMON = {
     "name": None,  # run name; default: the config file's stem
     "seed": 0,  # every random key of the run derives from it
     "body": "default",  # "default" (embedded CC0 body) or a path to an SMPL .pkl/.npz or jsoft body .npz
-    "devices": 1,  # data-parallel device count for training/fitting/simulation (1 = no sharding)
+    "devices": 1,  # data-parallel device count for training/fitting/simulation: an int or "all" (1 = no sharding)
+    # Several hosts (jsoft.distributed): a key left null is read from JSOFT_COORDINATOR, JSOFT_NUM_PROCESSES,
+    # JSOFT_PROCESS_ID; cluster "slurm" | "ompi" | "mpi4py" lets JAX read them from the launcher instead.
+    "distributed": {"coordinator": None, "num_processes": None, "process_id": None, "cluster": None},
 }
+# Values a key takes besides those of its default's type.
+_ALSO = {"devices": ("all",)}
 STAGES = ("data", "fit", "ae", "pose", "regress", "eval", "bench", "demo", "export")
 
 
@@ -78,6 +83,9 @@ def _merge(defaults: dict, given: dict, path: str, where: str) -> dict:
             known = ", ".join(sorted(defaults)) or "none"
             raise ConfigError(where, f"unknown key '{full}'", f"one of: {known}")
         default = defaults[key]
+        if isinstance(value, str) and value in _ALSO.get(full, ()):
+            out[key] = value
+            continue
         if isinstance(default, dict) and default:
             if not isinstance(value, dict):
                 raise ConfigError(where, f"'{full}' is a {type(value).__name__}", "a mapping")
@@ -137,8 +145,14 @@ def _check_values(cfg: dict, where: str) -> None:
         raise ConfigError(where, f"'body' = {cfg['body']!r}: no such file", "'default' or an SMPL .pkl/.npz or jsoft body .npz")
     if not 0 <= cfg["seed"] < 2**63:
         raise ConfigError(where, f"'seed' = {cfg['seed']}", "an integer in [0, 2**63)")
-    if cfg["devices"] < 1:
-        raise ConfigError(where, f"'devices' = {cfg['devices']}", "at least 1")
+    if cfg["devices"] != "all" and cfg["devices"] < 1:
+        raise ConfigError(where, f"'devices' = {cfg['devices']}", "at least 1, or 'all'")
+    from jsoft.distributed import resolve_settings
+
+    try:
+        resolve_settings(cfg["distributed"], environ={})  # the environment is read when the run starts
+    except ConfigError as err:
+        raise ConfigError(where, err.problem, err.expected) from None
     for stage in STAGES:
         try:
             module = importlib.import_module(f"experiments.stages.{stage}")

@@ -780,6 +780,43 @@ def fit_sequence(body: Body, meshes, *, beta=None, options: FitOptions | None = 
     )
 
 
+def fit_sequences(body: Body, sequences, *, devices=None, rig: Rig | None = None,
+                  vertices: np.ndarray | None = None, options: FitOptions | None = None,
+                  names: list[str] | None = None, on_done: Callable[[int, FitResult, float], None] | None = None,
+                  progress: Callable[[int], None] | None = None) -> list[FitResult]:
+    """`fit_sequence` of each of several sequences, spread over `devices` (a list, or a Mesh).
+
+    sequences: meshes (T_i, V, 3), or functions returning them (read when a device takes the sequence).
+    Sequence i is fitted on device i % n by one host thread per device (`jsoft.distributed.map_on_devices`),
+    with the body and rig copied to each device once: the same program on the same kind of device, so the
+    results equal a one-device fit, and the devices run at once. on_done(i, result, seconds) is called as
+    each one finishes (from its worker thread; e.g. to write it). devices=None: one after another.
+    """
+    from jsoft import distributed
+
+    opt = options or FitOptions()
+    if rig is None:
+        vertices = select_vertices(body, opt.pose_vertices)
+        rig = make_rig(body, vertices, opt.weight_tol)
+    devs = distributed.local_devices(devices) if hasattr(devices, "devices") else list(devices or [])
+    on = {d: (jax.device_put(body, d), jax.device_put(rig, d)) for d in devs}
+
+    def one(i, dev):
+        seq = sequences[i]
+        meshes = seq() if callable(seq) else seq
+        b, r = on[dev] if dev is not None else (body, rig)
+        t0 = time.perf_counter()
+        res = fit_sequence(b, meshes, options=opt, rig=r, vertices=vertices, progress=progress,
+                           name=names[i] if names else None)
+        if on_done is not None:
+            on_done(i, res, time.perf_counter() - t0)
+        return res
+
+    if not devs:
+        return [one(i, None) for i in range(len(sequences))]
+    return distributed.map_on_devices(one, list(range(len(sequences))), devs)
+
+
 def _outputs(body, beta, theta, trans, meshes, chunk):
     """Full-mesh residual (T,) and offsets (T, V, 3) in chunks of one compiled size."""
     n = meshes.shape[0]

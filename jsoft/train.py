@@ -13,9 +13,13 @@ Determinism: the data order of epoch e is a pure function of (seed, e) and the s
 (seed, s), so a run resumed from any checkpoint ends with the same parameters as an uninterrupted
 one, and the same seed gives the same numbers.
 
-Data-parallel later: every batch goes through `_place` before the step, and the step is built in
-`_make_step`; a `jax.sharding` Mesh plugs in there (device_put with a NamedSharding over the batch
-axis, replicated params) without touching the loop.
+Data parallel: `fit(..., mesh=jsoft.distributed.data_mesh(n))` splits every batch over the mesh's
+"data" axis in `_place` and replicates params and optimiser state; the step is the same function, jit
+with replicated outputs, so the compiler inserts the gradient all-reduce. The numbers are those of
+one device up to float summation order (the batch mean is reduced in pieces). Without a mesh (or with
+one device) nothing of this runs: the one-device path is unchanged. With several processes
+(`jsoft.distributed.initialize`) every process runs the same loop on the same seed-determined batches,
+holds only its devices' shards, and only process 0 writes checkpoints.
 """
 from __future__ import annotations
 
@@ -33,7 +37,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jsoft import checkpoint
+from jsoft import checkpoint, distributed
 from jsoft.errors import ConfigError, InputError, NumericalError
 
 LossFn = Callable[[Any, Any, jax.Array], "tuple[jax.Array, dict[str, jax.Array]]"]
@@ -194,12 +198,13 @@ def _all_finite(tree: Any) -> jax.Array:
     return jnp.stack(leaves).all() if leaves else jnp.asarray(True)
 
 
-def _make_step(loss_fn: LossFn, optimizer: optax.GradientTransformation) -> Callable:
+def _make_step(loss_fn: LossFn, optimizer: optax.GradientTransformation, mesh=None) -> Callable:
     """The jit-compiled update: (params, opt_state, batch, base_key, step) -> outputs.
 
     Returns (params', opt_state', loss, aux, ok, grad_finite_per_leaf, grad_norm). `ok` is False when
     the loss, a term or a gradient is non-finite; the caller then keeps the old params. With a
-    Mesh, in_shardings/out_shardings go on this jit (params replicated, batch sharded).
+    multi-device `mesh` every output is replicated (the batch comes in sharded, see `_place`): the
+    compiler then reduces the gradients over the batch shards before the update.
     """
     def step(params, opt_state, batch, base_key, i):
         key = jax.random.fold_in(base_key, i)
@@ -210,6 +215,8 @@ def _make_step(loss_fn: LossFn, optimizer: optax.GradientTransformation) -> Call
         ok = jnp.isfinite(loss) & _all_finite(aux) & _all_finite(grads)
         return params, opt_state, loss, aux, ok, leaf_ok, optax.global_norm(grads)
 
+    if distributed.is_sharded(mesh):
+        return jax.jit(step, out_shardings=distributed.replicated(mesh))
     return jax.jit(step)
 
 
@@ -218,28 +225,32 @@ _OPT_FIELDS = ("learning_rate", "schedule", "warmup_steps", "decay_steps", "fina
                "weight_decay", "b1", "b2", "eps")
 
 
-def _get_step(loss_fn: LossFn, config: TrainConfig, total: int | None, optimizer) -> Callable:
+def _get_step(loss_fn: LossFn, config: TrainConfig, total: int | None, optimizer, mesh=None) -> Callable:
     """The compiled step for this loss and optimiser, reused across `fit` calls (no recompiles when a
     stage trains several models with one loss function, or a run is resumed in the same process)."""
+    mesh = mesh if distributed.is_sharded(mesh) else None
     try:
         spans_run = config.schedule != "constant" and config.decay_steps is None
         key = (loss_fn, tuple(getattr(config, f) for f in _OPT_FIELDS), total if spans_run else None)
+        key = key if mesh is None else key + (mesh,)  # the one-device key stays what it was
         hash(key)
     except TypeError:
-        return _make_step(loss_fn, optimizer)
+        return _make_step(loss_fn, optimizer, mesh)
     if key not in _STEP_CACHE:
         if len(_STEP_CACHE) >= 8:
             _STEP_CACHE.pop(next(iter(_STEP_CACHE)))
-        _STEP_CACHE[key] = _make_step(loss_fn, optimizer)
+        _STEP_CACHE[key] = _make_step(loss_fn, optimizer, mesh)
     return _STEP_CACHE[key]
 
 
-def _place(batch: Any) -> Any:
+def _place(batch: Any, mesh=None) -> Any:
     """Move one batch onto the device(s) the step runs on.
 
-    The single entry point of data into the step: data parallelism replaces this by
-    `jax.device_put(batch, NamedSharding(mesh, P("batch")))`.
+    The single entry point of data into the step: one device takes the batch whole; a multi-device
+    mesh gets every leaf split along its sample axis over "data" (the size must divide evenly).
     """
+    if distributed.is_sharded(mesh):
+        return distributed.shard_batch(batch, mesh)
     return jax.device_put(batch)
 
 
@@ -467,7 +478,7 @@ def fit(loss_fn: LossFn, params: Any, data: Any, config: TrainConfig = TrainConf
         validate: Callable[[Any], dict] | None = None,
         callback: Callable[[int, Any, dict], bool | None] | None = None,
         steps_per_epoch: int | None = None, stop_after: int | None = None,
-        progress: bool | None = None, desc: str = "train") -> TrainResult:
+        progress: bool | None = None, desc: str = "train", mesh=None) -> TrainResult:
     """Train `params` to minimise `loss_fn` with Adam; returns TrainResult(params, history).
 
     loss_fn(params, batch, key) -> (loss, aux): pure and jit-able; `key` is fresh every step (for
@@ -487,6 +498,9 @@ def fit(loss_fn: LossFn, params: Any, data: Any, config: TrainConfig = TrainConf
     callback(step, params, record) after every step; returning True stops the run (checkpointed).
     stop_after: stop after this global step (checkpointed), e.g. to split a run in sessions.
     progress: tqdm bar on stderr; None = a live bar on a terminal, otherwise (a log file) a line every 30 s.
+    mesh: a `jax.sharding.Mesh` with a "data" axis (`jsoft.distributed.data_mesh`): with more than one
+        device, data-parallel training (batch_size a multiple of the device count; with several
+        processes only process 0 writes checkpoints). None: one device.
 
     history: loss / epoch / grad_norm per step (index i = step i + 1), terms {name: per step},
     epoch_loss per epoch, val [{"step", ...}], step, steps_per_s and samples_per_s (this session,
@@ -498,6 +512,11 @@ def fit(loss_fn: LossFn, params: Any, data: Any, config: TrainConfig = TrainConf
     """
     t_start = time.perf_counter()
     check_config(config)
+    sharded = distributed.is_sharded(mesh)
+    if sharded:
+        distributed.check_divisible(config.batch_size, mesh, "training.batch_size")
+    # Several processes share one checkpoint folder: only process 0 writes or deletes in it.
+    writer = ckpt_dir is not None and distributed.is_main()
     root = jax.random.key(config.seed)
     data_key, step_key = jax.random.split(root)
 
@@ -521,10 +540,12 @@ def fit(loss_fn: LossFn, params: Any, data: Any, config: TrainConfig = TrainConf
     history = _History()
     resumed_from = None
     last_ckpt = None
-    if ckpt_dir is not None:
+    if writer:
         _remove_stale_temps(ckpt_dir)
         if not resume:
             _discard_checkpoints(ckpt_dir)
+    if ckpt_dir is not None:
+        distributed.barrier("jsoft.train.fit:checkpoints")  # nobody reads a folder process 0 is clearing
     if ckpt_dir is not None and resume:
         found = load_latest(ckpt_dir)
         if found is not None:
@@ -535,10 +556,16 @@ def fit(loss_fn: LossFn, params: Any, data: Any, config: TrainConfig = TrainConf
             step, epoch, in_epoch = int(meta["step"]), int(meta["epoch"]), int(meta["in_epoch"])
             history = _History.from_tree(tree["history"], meta.get("val", []))
             resumed_from = step
+    if sharded:
+        if not config.drop_last and n_samples is not None:
+            distributed.check_divisible(n_samples % config.batch_size or config.batch_size, mesh,
+                                        "the last batch (drop_last: false)")
+        params, opt_state = distributed.replicate((params, opt_state), mesh)
+        step_key = distributed.replicate(step_key, mesh)
 
     def save(stopped: str | None = None) -> None:
         nonlocal last_ckpt
-        if ckpt_dir is None:
+        if not writer:
             return
         path = checkpoint_path(ckpt_dir, step)
         tree = {"params": params, "opt_state": _flatten_state(opt_state), "history": history.tree(step),
@@ -557,7 +584,7 @@ def fit(loss_fn: LossFn, params: Any, data: Any, config: TrainConfig = TrainConf
         if validate is not None and not (history.val and history.val[-1]["step"] == step):
             history.val.append({"step": step, **_as_float_dict(validate(params), "validate")})
 
-    train_fn = _get_step(loss_fn, config, total, optimizer)
+    train_fn = _get_step(loss_fn, config, total, optimizer, mesh)
     tty = sys.stderr.isatty()
     from tqdm import tqdm
 
@@ -572,7 +599,8 @@ def fit(loss_fn: LossFn, params: Any, data: Any, config: TrainConfig = TrainConf
                     stopped = "stop_after"
                     break
                 t0 = time.perf_counter()
-                out = train_fn(params, opt_state, _place(batch), step_key, jnp.int32(step))
+                i = distributed.replicate(np.int32(step), mesh) if sharded else jnp.int32(step)
+                out = train_fn(params, opt_state, _place(batch, mesh), step_key, i)
                 new_params, new_state, loss, aux, ok, leaf_ok, gnorm = out
                 loss, aux, ok, gnorm = jax.device_get((loss, aux, ok, gnorm))
                 dt = time.perf_counter() - t0
@@ -614,4 +642,6 @@ def fit(loss_fn: LossFn, params: Any, data: Any, config: TrainConfig = TrainConf
             "samples_per_s": session_samples / step_time if step_time > 0 else None,
             "compile_s": compile_s, "wall_s": time.perf_counter() - t_start,
             "resumed_from": resumed_from, "stopped": stopped}
+    if sharded:  # hand back plain host arrays: the callers' own jits then run on one device, in any process
+        params = jax.tree.map(lambda x: np.asarray(x.addressable_data(0)), params)
     return TrainResult(params, hist)

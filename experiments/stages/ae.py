@@ -94,7 +94,8 @@ def errors(reconstruct, deltas, rests, subj, faces, chunk: int = 512) -> dict:
     return {"mm": float(1000.0 * tot[0]), "normal": float(tot[1])}
 
 
-def train_ae(deltas, subj, rests, faces, a: dict, latent: int, seed: int, ckpt: Path | None, resume: bool, pca):
+def train_ae(deltas, subj, rests, faces, a: dict, latent: int, seed: int, ckpt: Path | None, resume: bool, pca,
+             mesh=None):
     from jsoft.models import soft_ae
     from jsoft.train import TrainConfig, fit
 
@@ -110,7 +111,7 @@ def train_ae(deltas, subj, rests, faces, a: dict, latent: int, seed: int, ckpt: 
     tc = TrainConfig(epochs=a["epochs"], batch_size=min(a["batch_size"], len(deltas)), learning_rate=a["learning_rate"],
                      seed=seed, checkpoint_every=1000, schedule="cosine", final_lr_scale=0.1)
     params, history = fit(loss_fn, params, {"delta": deltas, "subject": subj}, tc, ckpt_dir=ckpt, resume=resume,
-                          desc=f"ae-{latent}")
+                          desc=f"ae-{latent}", mesh=mesh)
     return params, config, history
 
 
@@ -139,7 +140,7 @@ def figure(table, path) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from experiments.common import Timer, load_body, require, setup, update_metrics
-    from jsoft import api
+    from jsoft import api, distributed
     from jsoft.data.store import read_splits
     from jsoft.models import pca as pca_lib
     from jsoft.models import soft_ae
@@ -180,7 +181,8 @@ def run(args: argparse.Namespace) -> int:
             row_pca[f"{split}_mm"], row_pca[f"{split}_normal"] = e["mm"], e["normal"]
         with Timer() as t_train:
             params, config, history = train_ae(deltas, subj, rests, faces, a, latent, cfg["seed"],
-                                               run_dir / "logs" / f"ae_{latent}_ckpt", not args.force, pca_full)
+                                               run_dir / "logs" / f"ae_{latent}_ckpt", not args.force, pca_full,
+                                               distributed.mesh_from_config(cfg))
         rec_ae = lambda d, p=params: soft_ae.reconstruct(p, d)  # noqa: E731
         row_ae = {"method": "ae", "dim": latent}
         for split, (d, s, r) in tests.items():
@@ -191,10 +193,13 @@ def run(args: argparse.Namespace) -> int:
         table += [row_pca, row_ae]
         print(f"ae: latent {latent}: PCA " + ", ".join(f"{k} {row_pca[k]:.2f}" for k in row_pca if k.endswith("_mm"))
               + " | AE " + ", ".join(f"{k} {row_ae[k]:.2f}" for k in row_ae if k.endswith("_mm")) + f" ({t_train.s:.0f} s)")
-        api.save(run_dir / f"soft_ae_{latent}.msgpack", params, {"format": "jsoft-soft-ae-1", "config": config._asdict()})
+        if distributed.is_main():
+            api.save(run_dir / f"soft_ae_{latent}.msgpack", params, {"format": "jsoft-soft-ae-1", "config": config._asdict()})
         if latent == a["latent"]:
             kept = (params, config)
     params, config = kept
+    if not distributed.is_main():  # every process trained the same replicated params; one writes them
+        return 0
     api.save(out, params, {"format": "jsoft-soft-ae-1", "config": config._asdict()})
     (run_dir / "figures").mkdir(exist_ok=True)
     if tests:

@@ -188,6 +188,8 @@ def run(args: argparse.Namespace) -> int:
         summary = dict(read_metrics(run_dir).get("data", {}))
     else:
         summary = _simulate(args, cfg, run_dir, body, files, subjects, splits, names, config, regions)
+        if summary is None:  # another process of a multi-host run: its sequences are written, process 0 merges
+            return 0
     if args.validate:
         from jsoft.sim import (
             validate as sim_validate,  # the simulator's own dataset report
@@ -203,11 +205,15 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _simulate(args, cfg, run_dir, body, files, subjects, splits, names, config, regions) -> dict:
-    """Simulate the sequences that are not on disk yet, then assemble dyna.h5 (streamed, atomic)."""
+def _simulate(args, cfg, run_dir, body, files, subjects, splits, names, config, regions) -> dict | None:
+    """Simulate the sequences that are not on disk yet, then assemble dyna.h5 (streamed, atomic).
+
+    None on every process but 0 of a multi-host run (process 0 assembles and summarises)."""
+    import jax
     from tqdm import tqdm
 
     from experiments.common import Timer
+    from jsoft import distributed
     from jsoft.data.dyna import DynaFile, write_dyna
     from jsoft.data.store import write_splits, write_truth
     from jsoft.files import read_npz, save_npz, write_text
@@ -218,9 +224,13 @@ def _simulate(args, cfg, run_dir, body, files, subjects, splits, names, config, 
     h5 = out / "dyna.h5"
     parts = out / "parts"
     parts.mkdir(parents=True, exist_ok=True)
+    # Several processes: each simulates its round-robin share of the sequences (chosen from the plan, not
+    # from what is on disk, which the others are changing) over its own devices; process 0 assembles.
+    mine = distributed.process_shard(names)
     # A part is written (atomically) after its truth file, so an existing part means a finished sequence.
-    todo = [n for n in names if args.force or not (parts / f"{n}.npz").exists()]
-    sim = Simulator(body, config, batch=d["batch"], regions=regions)
+    todo = [n for n in mine if args.force or not (parts / f"{n}.npz").exists()]
+    devices = distributed.local_mesh(distributed.mesh_from_config(cfg))
+    sim = Simulator(body, config, batch=d["batch"], regions=regions, devices=devices)
     jobs, frames_total = [], 0
     for n in todo:
         subject, motion = n.split("_", 1)
@@ -254,6 +264,14 @@ def _simulate(args, cfg, run_dir, body, files, subjects, splits, names, config, 
                 path = run_dir / "renders" / f"data_{subject}.png"
                 render_subject(body, f"{subject} b1={subjects[subject][1]:+.1f}", job.beta, verts, offs, d["renders"], path)
                 renders[subject] = str(path.relative_to(run_dir))
+    t_simulate = t_sim.s
+    if jax.process_count() > 1:
+        merged = _merge_processes(parts, {"stats": stats_all, "renders": renders, "frames": frames_total,
+                                          "simulate_s": t_sim.s})
+        if merged is None:
+            return None
+        stats_all, renders = merged["stats"], merged["renders"]
+        frames_total, t_simulate = merged["frames"], merged["simulate_s"]
     with Timer() as t_write:
         write_dyna(h5, {n: (lambda n=n: read_npz(parts / f"{n}.npz")["vertices"]) for n in names}, body.faces)
         write_splits(run_dir, splits)
@@ -266,10 +284,34 @@ def _simulate(args, cfg, run_dir, body, files, subjects, splits, names, config, 
     strain = [s["strain_limit_fraction"] for s in stats_all.values()]
     summary = {"frames": frames["train"] + frames["test"], "frames_split": frames,
                "subjects": splits["subjects"], "sequences": splits["sequences"],
-               "simulate_s": t_sim.s, "simulated_frames": frames_total, "substeps": config.substeps,
-               "frames_per_s": frames_total / max(t_sim.s, 1e-9), "write_s": t_write.s, "renders": renders,
+               "simulate_s": t_simulate, "simulated_frames": frames_total, "substeps": config.substeps,
+               "frames_per_s": frames_total / max(t_simulate, 1e-9), "write_s": t_write.s, "renders": renders,
                "strain_limit_fraction": float(np.mean(strain)) if strain else None}
     write_text(out / "summary.json", json.dumps({k: v for k, v in summary.items() if k != "sequences"}, indent=2))
-    print(f"data: {summary['frames']} frames in {len(names)} sequences ({frames_total} simulated in {t_sim.s:.0f} s, "
+    print(f"data: {summary['frames']} frames in {len(names)} sequences ({frames_total} simulated in {t_simulate:.0f} s, "
           f"{summary['frames_per_s']:.0f} frames/s)")
     return summary
+
+
+def _merge_processes(parts: Path, mine: dict) -> dict | None:
+    """Multi-host: write this process's stats, wait for all, and (process 0 only) return them merged:
+    stats and renders of every sequence, frames summed, simulate_s the slowest process's. None elsewhere."""
+    import jax
+
+    from jsoft import distributed
+    from jsoft.files import write_text
+
+    write_text(parts / f"process_{jax.process_index()}.json", json.dumps(mine))
+    distributed.barrier("jsoft.data:simulated")
+    if not distributed.is_main():
+        return None
+    merged = {"stats": {}, "renders": {}, "frames": 0, "simulate_s": 0.0}
+    for p in range(jax.process_count()):
+        path = parts / f"process_{p}.json"
+        got = json.loads(path.read_text())
+        path.unlink()
+        merged["stats"].update(got["stats"])
+        merged["renders"].update(got["renders"])
+        merged["frames"] += got["frames"]
+        merged["simulate_s"] = max(merged["simulate_s"], got["simulate_s"])
+    return merged

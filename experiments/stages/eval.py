@@ -378,7 +378,7 @@ def run(args: argparse.Namespace) -> int:
 
     from experiments.common import Timer, load_body, read_metrics, require, setup, update_metrics
     from experiments.stages import regress
-    from jsoft import api
+    from jsoft import api, distributed
     from jsoft.data.store import read_splits
 
     cfg, run_dir = setup(args, "eval")
@@ -414,6 +414,8 @@ def run(args: argparse.Namespace) -> int:
             timings[f"{variant}_train_s"] = t.s
         params, _ = api.load(path)
         models[variant] = regressor_model(params)
+    if not distributed.is_main():  # the variants are trained on every process; one evaluates and writes
+        return 0
     with Timer() as t:
         errors = errors_table(run_dir, body, models, groups)
     timings["errors_s"] = t.s

@@ -7,6 +7,11 @@ only the sequences it had not finished. A stored fit made with other fit options
 simulator's truth (`data/truth/`), each sequence is scored (residual, beta and joint-angle error,
 offset error, per region, absorbed fraction) and a few noisy copies are fitted too. Results go to
 `fit/summary.json` and the `fit` part of metrics.json.
+
+Several devices (`devices:` > 1) or processes (`distributed:`): each process fits its round-robin share of
+the sequences, one host thread per local device (`jsoft.fit.fit_sequences`: the same numbers as on one
+device), writing its own per-sequence files; after a barrier process 0 scores them all and writes the
+summary. frames_per_s is then the sum of the devices' throughputs.
 """
 from __future__ import annotations
 
@@ -87,6 +92,7 @@ def _result_from_store(stored: dict, options: FitOptions):
 
 
 def run(args: argparse.Namespace) -> int:
+    import jax
     from tqdm import tqdm
 
     from experiments.common import (
@@ -97,12 +103,15 @@ def run(args: argparse.Namespace) -> int:
         update_metrics,
         write_text,
     )
+    from jsoft import distributed
     from jsoft import fit as fitlib
     from jsoft.data.dyna import DynaFile
     from jsoft.data.store import fit_path, read_fit, read_truth, write_fit
 
     cfg, run_dir = setup(args, "fit")
     f = cfg["fit"]
+    mesh = distributed.mesh_from_config(cfg)
+    parallel = mesh is not None or jax.process_count() > 1
     h5 = Path(f["data"]) if f["data"] else run_dir / "data" / "dyna.h5"
     if not f["data"]:
         require(run_dir, ["data/dyna.h5"], "data")
@@ -129,9 +138,15 @@ def run(args: argparse.Namespace) -> int:
             stored = read_fit(run_dir, name)
             return str(stored.get("fingerprint", "")) == fingerprint
 
-        todo = [n for n in names if not done(n)]
+        shared = None
+        if parallel:
+            mine = [n for n in distributed.process_shard(names) if not done(n)]
+            shared = _fit_shard(run_dir, dyna, h5, body, mine, options, rig, vertices, fingerprint, mesh)
+            if shared is None:
+                return 0  # not process 0: its sequences are on disk, process 0 scores and summarises
+        todo = [] if parallel else [n for n in names if not done(n)]
         total = sum(dyna.num_frames(n) for n in todo)
-        if len(todo) < len(names):
+        if len(todo) < len(names) and not parallel:
             print(f"fit: {len(names) - len(todo)} of {len(names)} sequences already fitted with these options")
         with tqdm(total=total, desc="fit", unit="frame", disable=None) as bar:
             for name in names:
@@ -189,6 +204,7 @@ def run(args: argparse.Namespace) -> int:
         # compilation; it is counted when it is the only one); None when every fit was reused.
         "frames_per_s": _throughput(times), "fit_s": float(sum(t for _, t in times)),
         "first_sequence_s": times[0][1] if times else None,
+        **(shared or {}),
         "soft_weight": f["soft_weight"],
         "noise": {"noise_mm": f["noise_mm"], "sequences": [r["name"] for r in noisy],
                   "residual_mm_mean": _mean(noisy, "residual_mm_mean"),
@@ -206,3 +222,65 @@ def run(args: argparse.Namespace) -> int:
           f"{fmt(summary['offset_error_mm_mean'])} mm (offsets {fmt(summary['offset_true_mm_mean'])} mm), "
           f"{summary['failed_frames']} flagged, {fmt(summary['frames_per_s'])} frames/s")
     return 0
+
+
+def _fit_shard(run_dir, dyna, h5, body, names, options, rig, vertices, fingerprint, mesh) -> dict | None:
+    """Fit and write `names` (this process's share) over this process's devices of `mesh`; then wait for
+    the other processes. On process 0 returns the merged timing keys of the summary, elsewhere None.
+
+    frames_per_s is the sum over devices of each device's throughput after its first sequence (the one
+    that compiles), the one-device definition applied per device; fit_s is the slowest process's wall time.
+    """
+    import threading
+    import time
+
+    import jax
+    from tqdm import tqdm
+
+    from jsoft import distributed
+    from jsoft import fit as fitlib
+    from jsoft.data.store import write_fit
+    from jsoft.files import write_text
+
+    devices = distributed.local_devices(mesh)
+    lock = threading.Lock()  # h5py reads and the progress bar, from the device threads
+    per_device: list[list] = [[] for _ in devices]
+
+    def load(name):
+        with lock:
+            return dyna.read(name)
+
+    def written(i, res, seconds):
+        write_fit(run_dir, names[i], {**res.arrays(), "shape_steps": np.asarray(res.shape_steps),
+                                      "shape_status": np.asarray(res.shape_status), "timing_s": np.asarray(seconds),
+                                      "fingerprint": np.asarray(fingerprint)})
+        per_device[i % len(devices)].append((len(res.theta), seconds))
+
+    t0 = time.perf_counter()
+    with tqdm(total=sum(dyna.num_frames(n) for n in names), desc="fit", unit="frame", disable=None) as bar:
+        def progress(n):
+            with lock:
+                bar.update(n)
+
+        fitlib.fit_sequences(body, [lambda n=n: load(n) for n in names], devices=devices, rig=rig,
+                             vertices=vertices, options=options, names=[f"{h5}:{n}" for n in names],
+                             on_done=written, progress=progress)
+    mine = {"device_times": per_device, "wall_s": time.perf_counter() - t0}
+    (run_dir / "fit").mkdir(exist_ok=True)
+    if jax.process_count() > 1:
+        write_text(run_dir / "fit" / f"process_{jax.process_index()}.json", json.dumps(mine))
+    distributed.barrier("jsoft.fit:fitted")
+    if not distributed.is_main():
+        return None
+    got = [mine]
+    if jax.process_count() > 1:
+        paths = [run_dir / "fit" / f"process_{p}.json" for p in range(jax.process_count())]
+        got = [json.loads(p.read_text()) for p in paths]
+        for p in paths:
+            p.unlink()
+    rates = [_throughput(t) for g in got for t in g["device_times"] if t]
+    firsts = [t[0][1] for g in got for t in g["device_times"] if t]
+    return {"frames_per_s": float(sum(r for r in rates if r)) if any(rates) else None,
+            "fit_s": max(g["wall_s"] for g in got) if any(firsts) else 0.0,
+            "first_sequence_s": max(firsts) if firsts else None,
+            "devices": int(mesh.size) if mesh is not None else jax.process_count()}

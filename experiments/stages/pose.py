@@ -122,7 +122,7 @@ def figure(params, body, theta, config, path, frames: int) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from experiments.common import Timer, clip_files, load_body, mocap_folder, update_metrics
-    from jsoft import api
+    from jsoft import api, distributed
     from jsoft.models import pose_ae
     from jsoft.train import TrainConfig, fit
 
@@ -151,7 +151,10 @@ def run(args: argparse.Namespace) -> int:
                      seed=cfg["seed"], checkpoint_every=500)
     with Timer() as t_train:
         params, history = fit(partial(pose_ae.loss, config=config), params, data, tc,
-                              ckpt_dir=run_dir / "logs" / "pose_ckpt", resume=not args.force, desc="pose")
+                              ckpt_dir=run_dir / "logs" / "pose_ckpt", resume=not args.force, desc="pose",
+                              mesh=distributed.mesh_from_config(cfg))
+    if not distributed.is_main():  # every process trained the same replicated params; one writes them
+        return 0
     result = evaluate(params, body, held, config)
     result.update({"train_poses": int(len(theta)), "clips": used, "excluded_clips": sorted(exclude),
                    "train_s": t_train.s, "prepare_s": t_collect.s + t_prep.s,

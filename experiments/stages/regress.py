@@ -129,7 +129,7 @@ def windows(records, length: int, warmup: int, stride: int) -> dict:
 
 
 def train(records, rcfg: dict, seed: int, ckpt_dir: Path | None, epochs: int | None = None, desc: str = "regress",
-          resume: bool = True):
+          resume: bool = True, mesh=None):
     """Fit one regressor on records; returns (params, history)."""
     from jsoft.models import regressor
     from jsoft.train import TrainConfig, fit
@@ -143,7 +143,8 @@ def train(records, rcfg: dict, seed: int, ckpt_dir: Path | None, epochs: int | N
     tc = TrainConfig(epochs=epochs or rcfg["epochs"], batch_size=min(rcfg["batch_size"], len(data["gamma"])),
                      learning_rate=rcfg["learning_rate"], clip_norm=rcfg["clip_norm"], seed=seed,
                      schedule="cosine", final_lr_scale=0.1, checkpoint_every=500)
-    return fit(partial(regressor.loss, config=config), params, data, tc, ckpt_dir=ckpt_dir, resume=resume, desc=desc)
+    return fit(partial(regressor.loss, config=config), params, data, tc, ckpt_dir=ckpt_dir, resume=resume, desc=desc,
+               mesh=mesh)
 
 
 def predict_codes(params, gamma, beta):
@@ -212,7 +213,7 @@ def train_variant(run: Path, cfg: dict, body, overrides: dict | None = None, out
                   force: bool = False, records=None) -> dict:
     """Train one regressor variant (the full model, or an ablation via overrides) and write its model file."""
     from experiments.common import Timer
-    from jsoft import api
+    from jsoft import api, distributed
     from jsoft.data.store import read_splits
 
     rcfg = dict(cfg["regress"], **(overrides or {}))
@@ -231,7 +232,10 @@ def train_variant(run: Path, cfg: dict, body, overrides: dict | None = None, out
                                 resume=not force) if rcfg["transfer"] else []
     with Timer() as t_train:
         params, history = train(with_gamma(records + extra, rcfg["raw_theta"]), rcfg, cfg["seed"],
-                                out_dir / "logs" / "regress_ckpt", resume=not force)
+                                out_dir / "logs" / "regress_ckpt", resume=not force,
+                                mesh=distributed.mesh_from_config(cfg))
+    if not distributed.is_main():  # every process trained the same replicated params; one writes them
+        return {}
     api.save(out_dir / "regressor.msgpack", params, {"format": "jsoft-regressor-1", "config": rcfg})
     model = assemble(soft_params, pose_params, params, rcfg["raw_theta"])
     meta = {"fps": FPS, "raw_theta": rcfg["raw_theta"], "transfer": rcfg["transfer"], "mirror": rcfg["mirror"],
@@ -277,6 +281,8 @@ def run(args: argparse.Namespace) -> int:
         return 0
     body = load_body(cfg)
     report = train_variant(run_dir, cfg, body, force=args.force)
+    if not report:  # not the main process
+        return 0
     model, _ = api.load(run_dir / "model.msgpack")
     splits = read_splits(run_dir)
     report["held_out"] = evaluate(run_dir, model, body, splits["sequences"]["test"])

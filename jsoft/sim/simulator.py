@@ -37,9 +37,12 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
 
 from jsoft.body.geometry import neighbours
 from jsoft.body.lbs import has_pose_correctives
+from jsoft.distributed import AXIS, is_sharded
 from jsoft.errors import InputError, NumericalError
 from jsoft.sim import regions as R
 
@@ -502,19 +505,55 @@ def _frame(cfg: SimConfig, mesh: Mesh, shape: Shape, state: State, inputs):
     return new_state, (x, delta)
 
 
-@functools.partial(jax.jit, static_argnames=("cfg",), donate_argnames=("state",))
-def _run_chunk(cfg: SimConfig, mesh: Mesh, shape: Shape, state: State, inputs):
+def _scan_chunk(cfg: SimConfig, mesh: Mesh, shape: Shape, state: State, inputs):
     """lax.scan of `_frame` over one chunk: inputs with a leading frame axis; outputs (C, V, 3, N)."""
     return jax.lax.scan(lambda st, x: _frame(cfg, mesh, shape, st, x), state, inputs)
 
 
-@functools.partial(jax.jit, static_argnames=("cfg",))
-def _initial_state(cfg: SimConfig, mesh: Mesh, shape: Shape, Ga0, ta0) -> State:
+def _start_state(cfg: SimConfig, mesh: Mesh, shape: Shape, Ga0, ta0) -> State:
     a0 = -(_matvec(_blend(mesh.weights, Ga0), shape.rest) + _blend(mesh.weights, ta0))
     v_, _, n_ = shape.rest.shape
     z = jnp.zeros((v_, 3, n_), jnp.float32)
     zi = jnp.zeros((n_,), jnp.int32)
     return State(z, z, a0, jnp.zeros((), jnp.int32), zi - 1, zi - 1, zi, zi, jnp.zeros((n_,), jnp.float32))
+
+
+_run_chunk = functools.partial(jax.jit, static_argnames=("cfg",), donate_argnames=("state",))(_scan_chunk)
+_initial_state = functools.partial(jax.jit, static_argnames=("cfg",))(_start_state)
+
+
+# Several devices: every sequence is independent, so the batch axis (LAST in every per-sequence array)
+# is split over the mesh and each device runs the unchanged core on its own sequences (shard_map: no
+# communication, no partitioner guesses about the (K, 3, 3, N) -> (K, 9N) reshapes of `_blend`).
+
+
+def _seq_spec(x) -> P:
+    """Split the last (sequence) axis over "data"; scalars (the frame counter) are replicated."""
+    return P(*([None] * (x.ndim - 1)), AXIS) if x.ndim else P()
+
+
+@functools.lru_cache(maxsize=16)
+def _on_mesh(fn, cfg: SimConfig, mesh, in_specs, out_specs, donate: tuple = ()):
+    """jit(shard_map(fn(cfg, ...))) for one mesh and one set of specs (compiled once, like the core)."""
+    mapped = jax.shard_map(functools.partial(fn, cfg), mesh=mesh, in_specs=in_specs, out_specs=out_specs)
+    return jax.jit(mapped, donate_argnums=donate)
+
+
+def _specs(tree):
+    return jax.tree_util.tree_map(_seq_spec, tree)
+
+
+def _initial_state_sharded(cfg: SimConfig, dev_mesh, mesh: Mesh, shape: Shape, Ga0, ta0) -> State:
+    state = jax.eval_shape(functools.partial(_start_state, cfg), mesh, shape, Ga0, ta0)
+    fn = _on_mesh(_start_state, cfg, dev_mesh, (P(), _specs(shape), _seq_spec(Ga0), _seq_spec(ta0)), _specs(state))
+    return fn(mesh, shape, Ga0, ta0)
+
+
+def _run_chunk_sharded(cfg: SimConfig, dev_mesh, mesh: Mesh, shape: Shape, state: State, inputs):
+    out_specs = (_specs(state), (P(None, None, None, AXIS),) * 2)  # (x, delta) (C, V, 3, N)
+    fn = _on_mesh(_scan_chunk, cfg, dev_mesh, (P(), _specs(shape), _specs(state), _specs(inputs)), out_specs,
+                  donate=(2,))
+    return fn(mesh, shape, state, inputs)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -559,13 +598,20 @@ class Simulator:
 
     regions: the body's painting (computed once when None) — used for default tissue parameters and to
     name the region in blow-up messages.
+    devices: a `jax.sharding.Mesh` of this process's devices (`jsoft.distributed.local_mesh`): each batch
+    of sequences is split over them (the batch is rounded up to a multiple of the device count with
+    padding copies, as a short last batch already is). The numbers are those of one device.
     """
 
-    def __init__(self, body, config: SimConfig = SimConfig(), batch: int = 8, regions: R.Regions | None = None):
+    def __init__(self, body, config: SimConfig = SimConfig(), batch: int = 8, regions: R.Regions | None = None,
+                 devices=None):
         self.body = body
         self.config = config
-        self.batch = int(batch)
+        self.devices = devices if is_sharded(devices) else None
+        n_dev = 1 if self.devices is None else self.devices.size
+        self.batch = -(-int(batch) // n_dev) * n_dev
         self.mesh = mesh_arrays(body)
+        self._replicated = None  # self.mesh on every device of `devices`, made on first use
         self._regions = regions
         self._stats = None
 
@@ -620,7 +666,7 @@ class Simulator:
         t_max = max(lengths)
         t_pad = -(-t_max // c) * c
         stack = lambda arrs: np.stack(arrs, axis=-1)
-        shape = Shape(*[jnp.asarray(stack([getattr(s, f) for s in shapes])) for f in Shape._fields])
+        shape = Shape(*[self._put(stack([getattr(s, f) for s in shapes])) for f in Shape._fields])
 
         def padded(m: Motion):
             T = len(m.G)
@@ -634,12 +680,19 @@ class Simulator:
 
         pads = [padded(m) for m in motions]
         inputs = [np.stack([p[k] for p in pads], axis=-1) for k in range(5)]  # (T_pad, ..., N)
-        state = _initial_state(cfg, self.mesh, shape, jnp.asarray(np.stack([m.Ga[0] for m in motions], -1)),
-                               jnp.asarray(np.stack([m.ta[0] for m in motions], -1)))
+        Ga0, ta0 = (self._put(np.stack([getattr(m, f)[0] for m in motions], -1)) for f in ("Ga", "ta"))
+        if self.devices is None:
+            state = _initial_state(cfg, self.mesh, shape, Ga0, ta0)
+        else:
+            state = _initial_state_sharded(cfg, self.devices, self._mesh_on_devices(), shape, Ga0, ta0)
         burn = cfg.burn_in
         for k0 in range(0, t_pad, c):
-            chunk_in = tuple(jnp.asarray(x[k0:k0 + c]) for x in inputs)
-            state, (x, delta) = _run_chunk(cfg, self.mesh, shape, state, chunk_in)
+            chunk_in = tuple(self._put(x[k0:k0 + c]) for x in inputs)
+            if self.devices is None:
+                state, (x, delta) = _run_chunk(cfg, self.mesh, shape, state, chunk_in)
+            else:
+                state, (x, delta) = _run_chunk_sharded(cfg, self.devices, self._mesh_on_devices(), shape, state,
+                                                       chunk_in)
             bad = np.asarray(state.bad_frame)[:n_real]
             if (bad >= 0).any():
                 j = int(np.argmax(bad >= 0))
@@ -668,6 +721,18 @@ class Simulator:
                                 "strain_limit_fraction": float(strain[j]) / soft_frames,
                                 "contact_fraction": float(contact[j]) / soft_frames,
                                 "peak_displacement_m": float(peak[j])})
+
+    def _put(self, x: np.ndarray) -> jax.Array:
+        """A per-sequence array (..., N) onto the device(s): whole, or split along N over the mesh."""
+        if self.devices is None:
+            return jnp.asarray(x)
+        return jax.device_put(x, NamedSharding(self.devices, _seq_spec(x)))
+
+    def _mesh_on_devices(self) -> Mesh:
+        """The body's arrays copied to every device of the mesh once (not re-sent with each chunk)."""
+        if self._replicated is None:
+            self._replicated = jax.device_put(self.mesh, NamedSharding(self.devices, P()))
+        return self._replicated
 
     def simulate_one(self, job: Job) -> SimResult:
         """One sequence, whole arrays in memory (tests, small runs)."""
