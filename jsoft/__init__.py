@@ -9,7 +9,7 @@ The public surface:
 and the packages jsoft.body (body models), jsoft.motion, jsoft.sim, jsoft.fit, jsoft.models.
 """
 from jsoft import body, errors, motion
-from jsoft.api import animate, apply, descriptor, init_state, load, save, step
+from jsoft.api import animate, apply, descriptor, for_inference, init_state, load, save, step
 
 __version__ = "0.1.0"
-__all__ = ["body", "errors", "motion", "descriptor", "apply", "step", "init_state", "animate", "save", "load"]
+__all__ = ["body", "errors", "motion", "descriptor", "apply", "step", "init_state", "animate", "for_inference", "save", "load"]

@@ -1,4 +1,4 @@
-"""The small public surface: descriptor, apply, step, animate, save, load.
+"""The small public surface: descriptor, apply, step, animate, for_inference, save, load.
 
 A trained model is one plain param tree,
     {"pose_ae": E_pose/E_mesh/D_mesh params (absent for the raw-theta ablation),
@@ -41,6 +41,14 @@ def apply(params, gamma, beta):
     """
     z, _ = regressor.apply(params["regressor"], gamma, beta)
     return soft_ae.decode(params["soft_ae"], z)
+
+
+def for_inference(params, dtype=jnp.float32):
+    """The model with its decoder folded for inference (`soft_ae.for_inference`): same offsets, faster.
+
+    `apply`, `step` and `animate` accept either form; training code needs the unfolded params.
+    """
+    return {**params, "soft_ae": soft_ae.for_inference(params["soft_ae"], dtype)}
 
 
 def init_state(params, batch_shape=()):

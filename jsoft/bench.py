@@ -446,6 +446,8 @@ def bench_inference(params: dict, *, rounds: int = 30, avatars=(1, 16, 256), fra
     import jsoft
     from jsoft.models import pose_ae, regressor, soft_ae
 
+    # What a user runs: the decoder folded for inference (`jsoft.for_inference`); `raw` is the file's tree.
+    raw, params = params, jsoft.for_inference(params)
     out: dict[str, Any] = {}
     theta, trans, beta, gamma = _frame_inputs(params, None)
     h0 = jsoft.init_state(params)
@@ -480,15 +482,14 @@ def bench_inference(params: dict, *, rounds: int = 30, avatars=(1, 16, 256), fra
         # Waiting only every 10th frame: dispatch of frame t+1 overlaps the computation of frame t.
         thunks["whole_frame_async"] = streaming(lambda c: frame(params, c, theta, trans, beta), carry, block_every=10)
         for name in ("bfloat16", "float16"):
-            low = soft_ae.for_inference(sp, jnp.dtype(name))
+            low = soft_ae.for_inference(raw["soft_ae"], jnp.dtype(name))
             thunks[f"decoder_{name}"] = blocking(jax.jit(soft_ae.decode), low, z)
             f_low = jax.jit(_closed_stream({**params, "soft_ae": low}))
             thunks[f"baked_params_{name}"] = streaming(lambda c, f=f_low: f(c, theta, trans, beta), carry)
-        folded = fold_decoder(sp)
-        thunks["decoder_folded"] = blocking(jax.jit(decode_folded), folded, z)
-        p_fold = {**params, "soft_ae_folded": folded}
-        f_fold = jax.jit(lambda c, th, tr, b: stream_frame_folded(p_fold, c, th, tr, b))
-        thunks["baked_params_folded"] = streaming(lambda c: f_fold(c, theta, trans, beta), carry)
+        # The trained tree as saved (scale, bias and mean applied after the big matmul).
+        thunks["decoder_unfolded"] = blocking(jax.jit(soft_ae.decode), raw["soft_ae"], z)
+        f_raw = jax.jit(stream_frame)
+        thunks["whole_frame_unfolded"] = streaming(lambda c: f_raw(raw, c, theta, trans, beta), carry)
     t = interleaved(thunks, rounds=rounds, calls=10, baseline="whole_frame")
     progress(f"  parts: encoder {t['pose_encoder']['median_ms']:.3f} ms, regressor {t['regressor']['median_ms']:.3f} ms,"
              f" decoder {t['decoder']['median_ms']:.3f} ms; jsoft.step {t['jsoft_step']['median_ms']:.3f} ms; whole "
@@ -529,12 +530,11 @@ def bench_inference(params: dict, *, rounds: int = 30, avatars=(1, 16, 256), fra
         th = {"apply": blocking(app, params, g_n, beta_n, frames=n * t_len),
               "stream_frame": streaming(fr_n, stream_init(params, (n,)), th_n, tr_n, beta_n, frames=n)}
         if variants:
-            p16 = {**params, "soft_ae": soft_ae.for_inference(sp, jnp.bfloat16)}
+            p16 = jsoft.for_inference(raw, jnp.bfloat16)
             th["apply_bfloat16"] = blocking(jax.jit(jsoft.apply), p16, g_n, beta_n, frames=n * t_len)
             f16 = jax.jit(_closed_stream(p16))
             th["stream_frame_bfloat16"] = streaming(f16, stream_init(params, (n,)), th_n, tr_n, beta_n, frames=n)
-            p_fold = {**params, "soft_ae_folded": fold_decoder(sp)}
-            th["apply_folded"] = blocking(jax.jit(apply_folded), p_fold, g_n, beta_n, frames=n * t_len)
+            th["apply_unfolded"] = blocking(jax.jit(jsoft.apply), raw, g_n, beta_n, frames=n * t_len)
         calls = max(1, min(10, 2048 // (n * t_len)))
         r = interleaved(th, rounds=max(5, rounds // 3), calls=calls, baseline="apply")
         rate = {k: 1e3 / v["median_ms"] for k, v in r.items()}
@@ -550,7 +550,7 @@ def bench_inference(params: dict, *, rounds: int = 30, avatars=(1, 16, 256), fra
     out["batched"] = detail
 
     # Limits: what bounds the one-avatar frame and the decoder.
-    w = sp["decoder"]["pca"]["w"]
+    w = sp["decoder"]["folded"]
     p_dim, d_out = int(w.shape[0]), int(w.shape[1])
     mv = interleaved({"matvec": blocking(jax.jit(lambda y, w: y @ w), jnp.ones((p_dim,)), w)}, rounds=rounds)["matvec"]
     mv_flops, mv_bytes = 2.0 * p_dim * d_out, 4.0 * (p_dim * d_out + p_dim + d_out)
@@ -600,52 +600,6 @@ def bench_inference(params: dict, *, rounds: int = 30, avatars=(1, 16, 256), fra
     return out
 
 
-# A decoder with its fixed affine parts folded into the last layer (a proposal for soft_ae.for_inference):
-# (y * scale) @ W + b + mean == [y, 1] @ [scale[:, None] * W; b + mean]. The bias row rides inside the
-# matmul, so XLA writes the (..., 3V) output once instead of writing the product to a temporary buffer
-# and reading it back for the additions.
-def fold_decoder(soft_params: dict) -> dict:
-    """{"up", "res", "w": (P + 1, 3V)}: the decoder with scale, bias and mean folded into one weight."""
-    norm, dec = soft_params["norm"], soft_params["decoder"]
-    w = jnp.concatenate([norm["scale"][:, None] * dec["pca"]["w"], (dec["pca"]["b"] + norm["mean"])[None]], 0)
-    return {"up": dec["up"], "res": dec["res"], "w": w}
-
-
-def decode_folded(folded: dict, z):
-    """`soft_ae.decode` with a `fold_decoder` tree: z (..., L) -> offsets (..., V, 3), the same numbers."""
-    from jsoft import nn
-    from jsoft.models import soft_ae
-
-    y = nn.apply_dense(folded["up"], z)
-    y = nn.apply_residual_stack(folded["res"], y, nn.ResidualConfig(activation=soft_ae.ACTIVATION))
-    y = jnp.concatenate([y, jnp.ones(y.shape[:-1] + (1,), y.dtype)], -1)
-    x = y @ folded["w"]
-    return x.reshape(x.shape[:-1] + (-1, 3))
-
-
-def apply_folded(params: dict, gamma, beta):
-    """`jsoft.apply` with `decode_folded` (params carries "soft_ae_folded")."""
-    from jsoft.models import regressor
-
-    z, _ = regressor.apply(params["regressor"], gamma, beta)
-    return decode_folded(params["soft_ae_folded"], z)
-
-
-def stream_frame_folded(params: dict, carry: dict, theta_t, trans_t, beta, fps: float = 60.0):
-    """stream_frame with `decode_folded` for the decoder (params carries "soft_ae_folded")."""
-    from jsoft.models import descriptor, pose_ae, regressor
-
-    pose = pose_ae.encode_pose(params["pose_ae"], theta_t)
-    vel = (pose - carry["pose"]) * fps
-    acc = (vel - carry["vel"]) * fps
-    roots = jnp.concatenate([carry["root"], theta_t[..., None, :1, :]], -3)
-    trans = jnp.concatenate([carry["trans"], trans_t[..., None, :]], -2)
-    gamma = jnp.concatenate([pose, vel, acc, descriptor.root_motion(roots, trans, fps)[..., -1, :]], -1)
-    h, z = regressor.step(params["regressor"], carry["h"], gamma, beta)
-    offsets = decode_folded(params["soft_ae_folded"], z)
-    return {"h": h, "pose": pose, "vel": vel, "root": roots[..., 1:, :, :], "trans": trans[..., 1:, :]}, offsets
-
-
 # ---------------------------------------------------------------------------------------------
 # XLA options
 
@@ -662,11 +616,12 @@ def bench_flags(params: dict, flag_sets: dict[str, dict] | None = None, *, round
     import jsoft
     from jsoft.models import soft_ae
 
+    raw, params = params, jsoft.for_inference(params)
     flag_sets = FLAG_SETS if flag_sets is None else flag_sets
     theta, trans, beta, gamma = _frame_inputs(params, None)
     carry = stream_init(params)
     z = jnp.zeros((soft_ae.latent_dim(params["soft_ae"]),), jnp.float32)
-    p16 = {**params, "soft_ae": soft_ae.for_inference(params["soft_ae"], jnp.bfloat16)}
+    p16 = jsoft.for_inference(raw, jnp.bfloat16)
     t_len = max(1, FRAMES_PER_CALL // avatars)
     _, _, beta_n, _ = _frame_inputs(params, avatars, seed=avatars)
     g_n = jnp.zeros((avatars, t_len, gamma.shape[-1]), jnp.float32)
@@ -1057,8 +1012,8 @@ def markdown_table(results: dict) -> str:
         if b and b["name"] != "whole_frame":
             row(f"&nbsp;&nbsp;best float32 variant: {b['name']}, ms", _fmt(b["ms"]), f"<= {s['target']}",
                 "yes" if b["met"] else "**no**", f"min {_fmt(b['min_ms'])}, CPU time {_fmt(b['cpu_ms'])}")
-        for name in ("baked_params", "baked_params_donated_carry", "whole_frame_async", "baked_params_folded",
-                     "baked_params_bfloat16", "baked_params_float16", "decoder_folded", "decoder_bfloat16",
+        for name in ("baked_params", "baked_params_donated_carry", "whole_frame_async", "whole_frame_unfolded",
+                     "baked_params_bfloat16", "baked_params_float16", "decoder_unfolded", "decoder_bfloat16",
                      "decoder_float16"):
             v = t.get(name)
             if v and name.startswith("decoder"):  # ratios are to the whole frame: rescale to the decoder's
@@ -1072,7 +1027,7 @@ def markdown_table(results: dict) -> str:
             for key, label in (("apply_bfloat16_frames_per_s", "bfloat16 decoder"),
                                ("stream_frame_frames_per_s", "whole streaming frames"),
                                ("stream_frame_bfloat16_frames_per_s", "whole frames, bfloat16"),
-                               ("apply_folded_frames_per_s", "folded decoder")):
+                               ("apply_unfolded_frames_per_s", "decoder not folded")):
                 if r.get(key):
                     note.append(f"{label} {_fmt(r[key])}")
             goal = f">= {_fmt(r['target'])}" if r.get("target") else "-"

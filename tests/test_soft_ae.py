@@ -192,13 +192,15 @@ def test_save_load_round_trip_gives_identical_outputs(trained, tmp_path):
     np.testing.assert_array_equal(reconstruct(loaded, TEST), reconstruct(params, TEST))
 
 
-def test_half_precision_decoder_layer(trained):
+def test_inference_params_fold_the_decoder_and_keep_its_numbers(trained):
     params, _ = trained
     ref = np.asarray(reconstruct(params, TEST))
     z = jax.jit(soft_ae.encode)(params, TEST)
-    for dtype, tol in ((jnp.bfloat16, 1e-2), (jnp.float16, 2e-3)):
+    for dtype, tol in ((jnp.float32, 1e-5), (jnp.bfloat16, 1e-2), (jnp.float16, 2e-3)):
         fast = soft_ae.for_inference(params, dtype)
-        assert fast["decoder"]["pca"]["w"].dtype == dtype and params["decoder"]["pca"]["w"].dtype == jnp.float32
+        assert fast["decoder"]["folded"].dtype == dtype and params["decoder"]["pca"]["w"].dtype == jnp.float32
+        assert fast["decoder"]["folded"].shape == (params["decoder"]["pca"]["w"].shape[0] + 1, ref[0].size)
+        assert soft_ae.for_inference(fast) is fast  # folding twice is a no-op
         out = jax.jit(soft_ae.decode)(fast, z)
         assert out.dtype == jnp.float32
         np.testing.assert_allclose(out, ref, atol=tol * np.abs(ref).max())

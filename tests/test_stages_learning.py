@@ -76,3 +76,9 @@ def test_model_reloads_in_a_fresh_process_with_the_same_offsets(trained):
     for t in range(5):
         state, off = jsoft.step(params, state, gamma[t], jnp.asarray(fit["beta"]))
         np.testing.assert_allclose(np.asarray(off), here[t], atol=1e-5)
+    # The inference form (folded decoder) gives the same offsets, batch and stream.
+    fast = jsoft.for_inference(params)
+    scale = float(np.abs(here).max())
+    np.testing.assert_allclose(np.asarray(jsoft.apply(fast, gamma, jnp.asarray(fit["beta"]))), here, atol=1e-5 * scale)
+    _, off = jsoft.step(fast, jsoft.init_state(fast), gamma[0], jnp.asarray(fit["beta"]))
+    np.testing.assert_allclose(np.asarray(off), here[0], atol=1e-5 * scale)

@@ -22,7 +22,11 @@ DEFAULTS = {
         "raw_theta": False,  # ablation: raw joint rotations instead of theta_bar
         "transfer": True,  # motion transfer across subjects (SoftSMPL Sec. 5.2)
         "mirror": True,  # left-right mirrored copies of every training sequence
-        "subject_epochs": 40,  # epochs of each subject-specific regressor R_B used for transfer
+        # Each subject-specific regressor R_B (motion transfer) sees only its subject's ~20 windows: small
+        # batches and many epochs, or it is undertrained (40 one-batch epochs made transfer hurt: held-out
+        # 1.80 mm, no better than zero offsets, against 1.53 mm without transfer).
+        "subject_epochs": 100,
+        "subject_batch_size": 4,
         "clip_norm": 1.0,
     }
 }
@@ -32,7 +36,7 @@ FPS = 60.0
 
 def check_config(cfg: dict) -> str | None:
     r = cfg["regress"]
-    for key in ("hidden", "epochs", "batch_size", "window", "stride", "subject_epochs"):
+    for key in ("hidden", "epochs", "batch_size", "window", "stride", "subject_epochs", "subject_batch_size"):
         if r[key] < 1:
             return f"'regress.{key}' = {r[key]} (expected at least 1)"
     if not 0 <= r["warmup"] < r["window"]:
@@ -129,7 +133,7 @@ def windows(records, length: int, warmup: int, stride: int) -> dict:
 
 
 def train(records, rcfg: dict, seed: int, ckpt_dir: Path | None, epochs: int | None = None, desc: str = "regress",
-          resume: bool = True, mesh=None):
+          resume: bool = True, mesh=None, batch_size: int | None = None):
     """Fit one regressor on records; returns (params, history)."""
     from jsoft.models import regressor
     from jsoft.train import TrainConfig, fit
@@ -140,7 +144,7 @@ def train(records, rcfg: dict, seed: int, ckpt_dir: Path | None, epochs: int | N
     # Normalisation statistics from valid frames only (padding would pull the means to zero).
     valid = data["mask"] > 0
     params = regressor.init(key, config, data["gamma"][valid][None], data["beta"], data["z"][valid][None])
-    tc = TrainConfig(epochs=epochs or rcfg["epochs"], batch_size=min(rcfg["batch_size"], len(data["gamma"])),
+    tc = TrainConfig(epochs=epochs or rcfg["epochs"], batch_size=min(batch_size or rcfg["batch_size"], len(data["gamma"])),
                      learning_rate=rcfg["learning_rate"], clip_norm=rcfg["clip_norm"], seed=seed,
                      schedule="cosine", final_lr_scale=0.1, checkpoint_every=500)
     return fit(partial(regressor.loss, config=config), params, data, tc, ckpt_dir=ckpt_dir, resume=resume, desc=desc,
@@ -170,7 +174,8 @@ def transfer(records, rcfg: dict, seed: int, ckpt_root: Path | None, resume: boo
         own = [r for r in bar if r["subject"] == b]
         done = {r["motion"] for r in own}
         params, _ = train(own, rcfg, seed + 1000 + k, None if ckpt_root is None else ckpt_root / f"R_{b}",
-                          epochs=rcfg["subject_epochs"], desc=f"R_{b}", resume=resume)
+                          epochs=rcfg["subject_epochs"], desc=f"R_{b}", resume=resume,
+                          batch_size=rcfg["subject_batch_size"])
         beta_b = own[0]["beta"]
         for r in bar:
             if r["subject"] == b or r["motion"] in done:

@@ -20,8 +20,8 @@ corrections live. The normalisation statistics `norm` = {mean (D,), scale (P,) =
 standard deviations} are part of the params, fixed (no gradient flows into them; train with
 weight_decay = 0 or they would decay).
 
-Inference cost is dominated by W_pca_out (P x 3V), a single dense matmul; `for_inference(params,
-jnp.bfloat16)` stores it in half precision (float32 accumulation).
+Inference cost is dominated by W_pca_out (P x 3V), a single dense matmul; `for_inference(params)`
+folds the fixed scale, bias and mean into it (and can store it in half precision).
 """
 from __future__ import annotations
 
@@ -150,11 +150,19 @@ def encode(params: dict, delta: Array, *, key: Array | None = None, dropout: flo
 
 def decode(params: dict, z: Array, *, key: Array | None = None, dropout: float = 0.0,
            train_pca: bool = True) -> Array:
-    """D_soft: latent codes z (..., L) -> offsets (..., V, 3). Dropout only with a `key`."""
-    norm = jax.lax.stop_gradient(params["norm"])
+    """D_soft: latent codes z (..., L) -> offsets (..., V, 3). Dropout only with a `key`.
+
+    Works on trained params and on `for_inference` ones (same numbers up to float rounding).
+    """
     dec = params["decoder"]
     y = nn.apply_dense(dec["up"], z)
     y = nn.apply_residual_stack(dec["res"], y, _res_config(dropout), key=key)
+    if "folded" in dec:
+        w = dec["folded"]  # (P + 1, 3V): the last row is the bias, read by a constant 1 appended to y,
+        y = jnp.concatenate([y, jnp.ones(y.shape[:-1] + (1,), y.dtype)], -1)  # so it rides inside the matmul
+        x = jnp.dot(y.astype(w.dtype), w, preferred_element_type=jnp.float32)
+        return x.reshape(x.shape[:-1] + (-1, 3))
+    norm = jax.lax.stop_gradient(params["norm"])
     last = dec["pca"] if train_pca else jax.lax.stop_gradient(dec["pca"])
     x = nn.apply_dense(last, y * norm["scale"]) + norm["mean"]  # the one big matmul, P x 3V
     return x.reshape(x.shape[:-1] + (-1, 3))
@@ -168,14 +176,20 @@ def reconstruct(params: dict, delta: Array, *, key: Array | None = None, dropout
     return decode(params, z, key=k_dec, dropout=dropout, train_pca=train_pca)
 
 
-def for_inference(params: dict, dtype=jnp.bfloat16) -> dict:
-    """A copy of params with the decoder's last (P x 3V) layer weights stored as `dtype`.
+def for_inference(params: dict, dtype=jnp.float32) -> dict:
+    """A copy of params whose decoder has its fixed affine parts folded into the last layer.
 
-    float16 or bfloat16 halve its memory traffic; the matmul still accumulates in float32.
+    (y * scale) @ W + b + mean = y @ (scale[:, None] * W) + (b + mean): one (P + 1, 3V) weight
+    `decoder.folded`, so the (..., 3V) output is written once instead of going through two more
+    full-size element-wise passes. `dtype` (float16 / bfloat16) stores it in half precision (float32
+    accumulation); on CPUs without native half-precision matmuls that is slower, not faster.
+    Inference only: the encoder is kept, training code needs the unfolded params.
     """
-    dec = params["decoder"]
-    last = {**dec["pca"], "w": jnp.asarray(dec["pca"]["w"]).astype(dtype)}
-    return {**params, "decoder": {**dec, "pca": last}}
+    norm, dec = params["norm"], params["decoder"]
+    if "folded" in dec:
+        return params
+    w = jnp.concatenate([norm["scale"][:, None] * dec["pca"]["w"], (dec["pca"]["b"] + norm["mean"])[None]], 0)
+    return {**params, "decoder": {"up": dec["up"], "res": dec["res"], "folded": w.astype(dtype)}}
 
 
 # ---------------------------------------------------------------------------------------------

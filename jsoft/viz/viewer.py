@@ -167,7 +167,7 @@ class Player:
         if not clips:
             raise InputError(None, "no motion clips", "at least one clip")
         check_model(params, body)
-        self.params, self.body = params, body
+        self.params, self.body = jsoft.for_inference(params), body  # folded decoder: the fast inference form
         self.num_betas = body.num_betas
         self.clips = {c.name: c for c in clips}
         self.clip = clips[0]
