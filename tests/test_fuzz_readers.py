@@ -508,9 +508,6 @@ def _check_dyna(result):
         finite(v)
 
 
-@pytest.mark.xfail(reason="jsoft/data/dyna.py (another engineer's, in progress) still lets a rare TypeError escape: "
-                          "damaged files whose dataset names come back as bytes (_NAME.match in _open); reported "
-                          "on issue 12. Not strict: most runs pass already; drop the mark once fixed.", strict=False)
 def test_damaged_dyna_h5(files):
     pytest.importorskip("h5py")
     from jsoft.data.dyna import write_dyna

@@ -33,6 +33,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from jsoft.body import build
+    from jsoft.files import write_text
 
     out = Path(args.out) if args.out else build.default_path()
     if not args.render_only:
@@ -43,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {out} ({report['file_bytes'] / 1e6:.2f} MB) in {time.time() - t0:.1f} s")
         folder = Path(args.renders).parent
         folder.mkdir(parents=True, exist_ok=True)
-        (folder / "build.json").write_text(json.dumps(report, indent=2) + "\n")
+        write_text(folder / "build.json", json.dumps(report, indent=2) + "\n")
     if args.render or args.render_only:
         from jsoft.body import load
 

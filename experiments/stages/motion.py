@@ -115,6 +115,7 @@ def motion_summary(body, beta, theta, trans, fps, verts=None) -> dict:
 def run(args: argparse.Namespace) -> int:
     import jsoft.body as jb
     from jsoft import motion as jm
+    from jsoft.files import save_npz, write_text
 
     clip = Path(args.clip)
     body = jb.default() if args.body == "default" else jb.load(args.body)
@@ -134,21 +135,19 @@ def run(args: argparse.Namespace) -> int:
     name = clip.name[: -len(clip.suffix)] if clip.suffix else clip.name
     out = Path(args.out) if args.out else Path("runs") / "motion" / name
     out.mkdir(parents=True, exist_ok=True)
-    np.savez(out / "motion.npz", theta=theta, trans=trans, fps=np.float64(args.fps),
-             joint_names=np.array(r.joint_names), meta=json.dumps(r.meta, default=str))
+    save_npz(out / "motion.npz", {"theta": theta, "trans": trans, "fps": np.float64(args.fps),
+                                  "joint_names": np.array(r.joint_names), "meta": np.asarray(json.dumps(r.meta, default=str))})
 
     verts = skin_frames(body, beta, theta, trans)
     summary = motion_summary(body, beta, theta, trans, args.fps, verts)
     summary["retarget"] = r.meta
-    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+    write_text(out / "summary.json", json.dumps(summary, indent=2, default=str))
     print(f"{name}: {summary['frames']} frames at {args.fps:g} fps ({summary['duration_s']:.2f} s), "
           f"root speed mean {summary['root_speed_mean_m_s']:.2f} / max {summary['root_speed_max_m_s']:.2f} m/s, "
           f"lowest vertex p5 {summary['lowest_vertex_p5_m'] * 100:.1f} cm, min {summary['lowest_vertex_min_m'] * 100:.1f} cm")
 
     if args.render:
-        from PIL import Image
-
-        from jsoft.viz.render import save_png, tile
+        from jsoft.viz.render import save_gif, save_png, tile
 
         colors = side_colors(body)
         faces = np.asarray(body.faces)
@@ -162,10 +161,8 @@ def run(args: argparse.Namespace) -> int:
                      title=f"{name} on {body.info.get('name', 'body')}: side (travel to the right) / facing the heading")
         save_png(out / "strip.png", strip)
         step = max(1, int(round(args.fps / args.gif_fps)))
-        gif = [Image.fromarray(render_frame(verts[i], faces, colors, root[i], yaw_side, args.size))
-               for i in range(0, len(theta), step)]
-        gif[0].save(out / "clip.gif", save_all=True, append_images=gif[1:], duration=int(round(1000 * step / args.fps)),
-                    loop=0, optimize=False)
+        gif = [render_frame(verts[i], faces, colors, root[i], yaw_side, args.size) for i in range(0, len(theta), step)]
+        save_gif(out / "clip.gif", gif, args.fps / step)
         print(f"wrote {out / 'strip.png'} and {out / 'clip.gif'} ({len(gif)} frames)")
     print(f"wrote {out / 'motion.npz'} and {out / 'summary.json'}")
     return 0

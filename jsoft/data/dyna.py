@@ -113,7 +113,8 @@ class DynaFile:
                 raise InputError(where, f"'faces' is not an (F, 3) dataset (got {getattr(ds, 'shape', type(ds).__name__)})",
                                  "faces (F, 3), 0-based vertex ids")
             faces = np.asarray(ds[()])
-            keys = list(f.keys())
+            # A damaged name table can hand back bytes (or worse) instead of str: skip what is not a name.
+            keys = [k for k in f.keys() if isinstance(k, str)]
         except InputError:
             raise
         except _H5_ERRORS as err:
