@@ -62,3 +62,16 @@ def test_same_seed_same_params():
     b = R.init(jax.random.PRNGKey(7), R.RegressorConfig(hidden=8), gamma, beta, z)
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_model_trained_on_the_first_betas_reads_only_those():
+    gamma, beta, z = _data(2, b=6)
+    cfg = R.RegressorConfig(hidden=16)
+    params = R.init(jax.random.PRNGKey(2), cfg, gamma, beta[:, :2], z)
+    short, _ = R.apply(params, gamma, beta[:, :2], None, cfg)
+    full, _ = R.apply(params, gamma, beta, None, cfg)  # the other four are ignored, not an error
+    np.testing.assert_array_equal(np.asarray(full), np.asarray(short))
+    other = beta.at[:, 2:].set(100.0)
+    np.testing.assert_array_equal(np.asarray(R.apply(params, gamma, other, None, cfg)[0]), np.asarray(short))
+    changed = beta.at[:, 1].add(1.0)
+    assert not np.allclose(np.asarray(R.apply(params, gamma, changed, None, cfg)[0]), np.asarray(short))

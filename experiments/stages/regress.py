@@ -28,6 +28,11 @@ DEFAULTS = {
         "subject_epochs": 100,
         "subject_batch_size": 4,
         "clip_norm": 1.0,
+        # Shape parameters the regressor reads (the first k; None = all). With 8 training bodies all 16
+        # identify each subject, and the regressor memorises them: held-out error 1.80 mm (= zero offsets)
+        # after 1800 steps with 16, 1.50 mm with 2 (no transfer; new bodies 1.31 vs 1.80 mm).
+        "betas": 2,
+        "transfer_per_subject": None,  # transferred motions per subject (None = every one it did not perform)
     }
 }
 
@@ -39,6 +44,9 @@ def check_config(cfg: dict) -> str | None:
     for key in ("hidden", "epochs", "batch_size", "window", "stride", "subject_epochs", "subject_batch_size"):
         if r[key] < 1:
             return f"'regress.{key}' = {r[key]} (expected at least 1)"
+    for key in ("betas", "transfer_per_subject"):
+        if r[key] is not None and (not isinstance(r[key], int) or isinstance(r[key], bool) or r[key] < 1):
+            return f"'regress.{key}' = {r[key]!r} (expected a positive integer or null)"
     if not 0 <= r["warmup"] < r["window"]:
         return f"'regress.warmup' = {r['warmup']} (expected 0 <= warmup < window = {r['window']})"
     return None
@@ -139,6 +147,8 @@ def train(records, rcfg: dict, seed: int, ckpt_dir: Path | None, epochs: int | N
     from jsoft.train import TrainConfig, fit
 
     data = windows(records, rcfg["window"], rcfg["warmup"], rcfg["stride"])
+    if rcfg.get("betas"):
+        data["beta"] = data["beta"][:, : rcfg["betas"]]
     config = regressor.RegressorConfig(hidden=rcfg["hidden"])
     key = jax.random.key(seed)
     # Normalisation statistics from valid frames only (padding would pull the means to zero).
@@ -177,10 +187,16 @@ def transfer(records, rcfg: dict, seed: int, ckpt_root: Path | None, resume: boo
                           epochs=rcfg["subject_epochs"], desc=f"R_{b}", resume=resume,
                           batch_size=rcfg["subject_batch_size"])
         beta_b = own[0]["beta"]
-        for r in bar:
-            if r["subject"] == b or r["motion"] in done:
+        others = [r for r in bar if r["subject"] != b]
+        if rcfg.get("transfer_per_subject"):  # a seeded subset: synthetic data must not drown the captured
+            order = np.random.default_rng(seed + 2000 + k).permutation(len(others))
+            others = [others[i] for i in order]
+        made = 0
+        for r in others:
+            if r["motion"] in done or made >= (rcfg.get("transfer_per_subject") or len(others)):
                 continue
             done.add(r["motion"])
+            made += 1
             z = predict_codes(params, r["gamma"][None], beta_b[None])[0]
             new.append({"name": f"{b}_{r['motion']}~from_{r['subject']}", "subject": b, "motion": r["motion"],
                         "gamma_bar": r["gamma_bar"], "gamma_raw": r["gamma_raw"], "beta": beta_b, "z": z,
@@ -194,14 +210,20 @@ def cached_transfer(records, rcfg: dict, seed: int, folder: Path, resume: bool =
 
     path = folder / "transferred.npz"
     keys = ("gamma_bar", "gamma_raw", "beta", "z", "mask")
+    # What the transferred sequences depend on besides the records: a cache made with other settings is redone.
+    settings = {k: rcfg.get(k) for k in ("hidden", "window", "warmup", "stride", "learning_rate", "clip_norm", "betas",
+                                         "subject_epochs", "subject_batch_size", "transfer_per_subject")}
+    settings["seed"] = seed
     if resume and path.exists():
         d = read_npz(path, "transferred sequences written by the regress stage")
         meta = json.loads(str(d["meta"]))
-        return [{"name": m["name"], "subject": m["subject"], "motion": m["motion"],
-                 **{k: d[f"{i}_{k}"] for k in keys}} for i, m in enumerate(meta)]
-    new = transfer(records, rcfg, seed, folder, resume)
+        if isinstance(meta, dict) and meta.get("settings") == settings:
+            return [{"name": m["name"], "subject": m["subject"], "motion": m["motion"],
+                     **{k: d[f"{i}_{k}"] for k in keys}} for i, m in enumerate(meta["sequences"])]
+    new = transfer(records, rcfg, seed, folder, resume=False)
     arrays = {f"{i}_{k}": r[k] for i, r in enumerate(new) for k in keys}
-    arrays["meta"] = np.asarray(json.dumps([{k: r[k] for k in ("name", "subject", "motion")} for r in new]))
+    arrays["meta"] = np.asarray(json.dumps({"settings": settings, "sequences": [
+        {k: r[k] for k in ("name", "subject", "motion")} for r in new]}))
     folder.mkdir(parents=True, exist_ok=True)
     save_npz(path, arrays)
     return new

@@ -40,6 +40,8 @@ def init(key, config: RegressorConfig, gamma, beta, z) -> dict:
 
 
 def _inputs(params, gamma, beta, config: RegressorConfig):
+    # A model trained on the first k shape parameters reads those of any longer beta.
+    beta = beta[..., : params["norm"]["beta"]["mean"].shape[-1]]
     g = (gamma - params["norm"]["gamma"]["mean"]) / params["norm"]["gamma"]["std"]
     bn = (beta - params["norm"]["beta"]["mean"]) / params["norm"]["beta"]["std"]
     bn = jnp.broadcast_to(bn[..., None, :], g.shape[:-1] + bn.shape[-1:])
@@ -60,7 +62,8 @@ def state_size(params) -> int:
 def apply(params, gamma, beta, h0=None, config: RegressorConfig = RegressorConfig()):
     """gamma (..., T, D), beta (..., B) -> (codes (..., T, L), final GRU state (..., H)).
 
-    beta's leading dims broadcast against gamma's. h0 = None starts from the zero state.
+    beta's leading dims broadcast against gamma's; only its first k entries are read (k = the size of
+    the training betas). h0 = None starts from the zero state.
     """
     h = _inputs(params, gamma, beta, config)
     g, h_last = nn.apply_gru(params["gru"], h, h0)
