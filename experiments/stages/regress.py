@@ -32,7 +32,10 @@ DEFAULTS = {
         # identify each subject, and the regressor memorises them: held-out error 1.80 mm (= zero offsets)
         # after 1800 steps with 16, 1.50 mm with 2 (no transfer; new bodies 1.31 vs 1.80 mm).
         "betas": 2,
-        "transfer_per_subject": None,  # transferred motions per subject (None = every one it did not perform)
+        # Transferred motions per subject (None = every one it did not perform: 42 here, and 672 synthetic
+        # sequences beside 96 captured ones made the held-out error 1.90 mm, worse than zero offsets; 6 gave
+        # 1.44 mm against 1.47 mm without transfer).
+        "transfer_per_subject": 6,
     }
 }
 
