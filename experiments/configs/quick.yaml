@@ -45,5 +45,5 @@ eval:
   render_clips: ["09_10"]
   render_frames: 2
   gif_frames: 10
-  runtime_repeats: 50
+  runtime_rounds: 3
   dyna_latent: 8

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 from pathlib import Path
 
 import jax
@@ -20,7 +19,7 @@ DEFAULTS = {
         "render_clips": ["01_01", "09_10"],  # new motion + new subject renders (Figure 8)
         "render_frames": 4,
         "gif_frames": 90,
-        "runtime_repeats": 200,
+        "runtime_rounds": 20,  # interleaved rounds of 10 calls for the runtime profile
     }
 }
 
@@ -170,37 +169,21 @@ def speed_curves(run, body, models: dict, names, beta1, frames: int, batch: int 
     return out
 
 
-def runtime_profile(params, body, repeats: int) -> dict:
-    """Median ms per frame of the three parts of one streaming step (one avatar, after compilation)."""
-    from jsoft.models import pose_ae, regressor, soft_ae
+def runtime_profile(params, rounds: int, avatars=(1, 16, 256)) -> dict:
+    """Median ms per frame of one streaming avatar, split like the paper, and batched avatar-frames/s.
 
-    theta = jnp.zeros((body.num_joints, 3))
-    beta = jnp.zeros(body.num_betas)
-    state = jnp.zeros(regressor.state_size(params["regressor"]))
-    d = params["regressor"]["norm"]["gamma"]["mean"].shape[-1]
-    gamma = jnp.zeros(d)
-    z = jnp.zeros(params["soft_ae"]["decoder"]["up"]["w"].shape[0])
-    parts = {
-        "pose_encoder": (jax.jit(lambda t: pose_ae.encode_pose(params["pose_ae"], t)), (theta,)) if "pose_ae" in params else None,
-        "regressor": (jax.jit(lambda s, g, b: regressor.step(params["regressor"], s, g, b)), (state, gamma, beta)),
-        "decoder": (jax.jit(lambda zz: soft_ae.decode(params["soft_ae"], zz)), (z,)),
-    }
-    out = {}
-    for name, item in parts.items():
-        if item is None:
-            out[name] = 0.0
-            continue
-        fn, args = item
-        jax.block_until_ready(fn(*args))
-        times = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn(*args))
-            times.append(time.perf_counter() - t0)
-        out[name] = 1000.0 * float(np.median(times))
-    out["total"] = sum(out.values())
-    out["device"] = jax.devices()[0].device_kind
-    return out
+    Measured by `jsoft.bench.bench_inference` (after compilation, interleaved repeats) on the model in
+    its inference form (`jsoft.for_inference`).
+    """
+    from jsoft.bench import bench_inference
+
+    inf = bench_inference(params, rounds=rounds, avatars=avatars, variants=False, progress=lambda msg: None)
+    step = inf["step_ms"]
+    return {"pose_encoder": step["pose_encoder_ms"], "regressor": step["regressor_ms"], "decoder": step["decoder_ms"],
+            "total": step["pose_encoder_ms"] + step["regressor_ms"] + step["decoder_ms"],
+            "whole_frame": step["value"], "jsoft_step": step["jsoft_step_ms"],
+            "frames_per_s": {n: r["value"] for n, r in inf["frames_per_s"].items()},
+            "device": jax.devices()[0].device_kind}
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -334,11 +317,16 @@ def write_report(run: Path, metrics: dict, renders: dict, claims: list[str]) -> 
     for key, path in renders.items():
         lines += [f"![{key}]({path})", ""]
     rt = ev["runtime_ms"]
-    lines += ["## Runtime per frame, one avatar (ms)", "",
-              f"On {rt.get('device', 'cpu')} ({rt.get('machine', '')}); the paper reports 0.6 / 1.9 / 2.3 = 4.8 ms "
-              "on a GTX 1080 with TensorRT.", "",
-              _table([{k: v for k, v in rt.items() if k in ("pose_encoder", "regressor", "decoder", "total")}],
-                     ["pose_encoder", "regressor", "decoder", "total"], "{:.3f}"), ""]
+    lines += ["## Runtime per frame (ms)", "",
+              f"On {rt.get('device', 'cpu')} ({rt.get('machine', '')}), after compilation, medians of interleaved "
+              "repeats (`jsoft.bench`); the paper reports 0.6 / 1.9 / 2.3 = 4.8 ms on a GTX 1080 with TensorRT. "
+              "`whole frame` is one jitted call of pose encoder, causal descriptor, GRU and decoder for one "
+              "streaming avatar.", "",
+              _table([rt], [k for k in ("pose_encoder", "regressor", "decoder", "total", "whole_frame") if k in rt],
+                     "{:.3f}"), ""]
+    if rt.get("frames_per_s"):
+        lines += ["Many avatars at once (`jsoft.apply`), avatar-frames per second: "
+                  + ", ".join(f"{n}: {v:,.0f}" for n, v in rt["frames_per_s"].items()) + ".", ""]
     if "dyna" in ev:
         lines += ["## Dyna-style baseline", "", f"Ridge weight {ev['dyna']['ridge']} chosen on free-running rollouts "
                   f"(rollout error on training sequences {ev['dyna']['rollout_mm']:.2f} mm).", ""]
@@ -425,7 +413,7 @@ def run(args: argparse.Namespace) -> int:
                               e["beta1"], e["speed_frames"])
     timings["speed_s"] = t.s
     full, _ = api.load(run_dir / "model.msgpack")
-    runtime = runtime_profile(full, body, e["runtime_repeats"])
+    runtime = runtime_profile(full, e["runtime_rounds"])
     runtime["machine"] = f"{platform.processor() or platform.machine()}, {__import__('os').cpu_count()} cores"
     (run_dir / "figures").mkdir(exist_ok=True)
     (run_dir / "renders").mkdir(exist_ok=True)
