@@ -473,6 +473,32 @@ def _numerical_error(step: int, epoch: int, loss: float, terms: dict, leaf_ok: A
     return err
 
 
+class _LogLines:
+    """The progress bar's interface for a log file: one whole line every `every` seconds (tqdm's carriage
+    returns pile up in one line there, and wait in the buffer for a newline)."""
+
+    def __init__(self, total: int | None, step: int, desc: str, every: float = 30.0):
+        self.total, self.n, self.desc, self.every = total, step, desc, every
+        self.t0 = self.last = time.perf_counter()
+        self.start, self.postfix = step, ""
+
+    def update(self, n: int = 1) -> None:
+        self.n += n
+        now = time.perf_counter()
+        if now - self.last >= self.every or self.n == self.total:
+            self.last = now
+            rate = (self.n - self.start) / max(now - self.t0, 1e-9)
+            of = f"/{self.total}" if self.total else ""
+            print(f"{self.desc}: step {self.n}{of}, {rate:.2f} steps/s, {now - self.t0:.0f} s{self.postfix}",
+                  file=sys.stderr, flush=True)
+
+    def set_postfix(self, refresh: bool = False, **kw) -> None:
+        self.postfix = "".join(f", {k} {v}" for k, v in kw.items())
+
+    def close(self) -> None:
+        pass
+
+
 def fit(loss_fn: LossFn, params: Any, data: Any, config: TrainConfig = TrainConfig(), *,
         ckpt_dir: str | os.PathLike | None = None, resume: bool = True,
         validate: Callable[[Any], dict] | None = None,
@@ -497,7 +523,7 @@ def fit(loss_fn: LossFn, params: Any, data: Any, config: TrainConfig = TrainConf
     validate(params) -> dict of floats, called every `config.validate_every` steps and at the end.
     callback(step, params, record) after every step; returning True stops the run (checkpointed).
     stop_after: stop after this global step (checkpointed), e.g. to split a run in sessions.
-    progress: tqdm bar on stderr; None = a live bar on a terminal, otherwise (a log file) a line every 30 s.
+    progress: progress on stderr; None = a live tqdm bar on a terminal, otherwise (a log file) a line every 30 s.
     mesh: a `jax.sharding.Mesh` with a "data" axis (`jsoft.distributed.data_mesh`): with more than one
         device, data-parallel training (batch_size a multiple of the device count; with several
         processes only process 0 writes checkpoints). None: one device.
@@ -585,11 +611,13 @@ def fit(loss_fn: LossFn, params: Any, data: Any, config: TrainConfig = TrainConf
             history.val.append({"step": step, **_as_float_dict(validate(params), "validate")})
 
     train_fn = _get_step(loss_fn, config, total, optimizer, mesh)
-    tty = sys.stderr.isatty()
-    from tqdm import tqdm
+    show = True if progress is None else progress
+    if sys.stderr.isatty() or not show:
+        from tqdm import tqdm
 
-    bar = tqdm(total=total, initial=step, desc=desc, disable=not (True if progress is None else progress),
-               dynamic_ncols=True, leave=not tty, mininterval=0.1 if tty else 30.0)
+        bar = tqdm(total=total, initial=step, desc=desc, disable=not show, dynamic_ncols=True, leave=False)
+    else:
+        bar = _LogLines(total, step, desc)
     stopped = "done"
     session_steps, session_samples, step_time, compile_s = 0, 0, 0.0, 0.0
     try:
