@@ -246,8 +246,8 @@ def render_clips(model_params, body, clips, frames: int, gif_frames: int, out: P
             picks = sorted(np.argsort(speed)[::-1][: frames * 8:8][:frames]) if len(speed) > frames else range(len(posed))
             for f in picks:
                 images.append(render(posed[f] - np.array([trans[f][0], 0, trans[f][2]]), faces,
-                                     colors=colormap(mag[f], 0.0, 30.0), size=(240, 300)))
-                labels.append(f"{clip} {label} t={f / FPS:.2f}s")
+                                     colors=colormap(mag[f], 0.0, 10.0), size=(240, 300)))
+                labels.append(f"{clip} {label} t={f / FPS:.2f}s, 0-10 mm")
             strips[label] = (posed, mag, trans)
         save_png(out / f"{clip}_colormap.png", tile(images, cols=frames, labels=labels))
         written[clip] = f"renders/{clip}_colormap.png"
@@ -255,7 +255,7 @@ def render_clips(model_params, body, clips, frames: int, gif_frames: int, out: P
             gif = []
             n = min(gif_frames, min(len(v[0]) for v in strips.values()))
             for f in range(n):
-                row = [render(p[f] - np.array([tr[f][0], 0, tr[f][2]]), faces, colors=colormap(m[f], 0.0, 30.0),
+                row = [render(p[f] - np.array([tr[f][0], 0, tr[f][2]]), faces, colors=colormap(m[f], 0.0, 10.0),
                               view="side", size=(200, 260)) for p, m, tr in strips.values()]
                 gif.append(np.concatenate(row, axis=1))
             save_gif(out / f"{clip}_heavy_thin.gif", gif, 30.0)
