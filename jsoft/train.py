@@ -213,7 +213,7 @@ def _make_step(loss_fn: LossFn, optimizer: optax.GradientTransformation, mesh=No
         params = optax.apply_updates(params, updates)
         leaf_ok = jax.tree_util.tree_map(lambda g: jnp.all(jnp.isfinite(g)), grads)
         ok = jnp.isfinite(loss) & _all_finite(aux) & _all_finite(grads)
-        return params, opt_state, loss, aux, ok, leaf_ok, optax.global_norm(grads)
+        return params, opt_state, loss, aux, ok, leaf_ok, optax.tree.norm(grads)
 
     if distributed.is_sharded(mesh):
         return jax.jit(step, out_shardings=distributed.replicated(mesh))
