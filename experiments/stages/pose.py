@@ -66,7 +66,7 @@ def collect_poses(body, files, stride: int, exclude: set[str], progress=True):
     from jsoft.motion import load_bvh, mirror, retarget
 
     train, held, used = [], [], []
-    for path in tqdm(files, desc="poses", disable=not progress):
+    for path in tqdm(files, desc="poses", disable=None if progress else True):  # None: a terminal only
         clip = path.name.split(".")[0]
         theta, _, _ = retarget(load_bvh(path), body)
         theta = np.asarray(theta, np.float32)[::stride]
