@@ -247,9 +247,10 @@ def render_clips(model_params, body, clips, frames: int, gif_frames: int, out: P
             for f in picks:
                 images.append(render(posed[f] - np.array([trans[f][0], 0, trans[f][2]]), faces,
                                      colors=colormap(mag[f], 0.0, 10.0), size=(240, 300)))
-                labels.append(f"{clip} {label} t={f / FPS:.2f}s, 0-10 mm")
+                labels.append(f"beta1 {b1:+.1f}, t = {f / FPS:.2f} s")
             strips[label] = (posed, mag, trans)
-        save_png(out / f"{clip}_colormap.png", tile(images, cols=frames, labels=labels))
+        save_png(out / f"{clip}_colormap.png", tile(images, cols=frames, labels=labels,
+                                                    title=f"{clip}: offset magnitude, 0 (dark) to 10 mm (yellow)"))
         written[clip] = f"renders/{clip}_colormap.png"
         if clip.startswith("09"):
             gif = []
