@@ -275,13 +275,6 @@ def load(path: str | os.PathLike) -> tuple[dict, dict]:
     Raises InputError (one line: the file, what is wrong, what was expected) for a missing,
     truncated, corrupted or foreign file.
     """
-    try:
-        with open(path, "rb") as f:
-            data = f.read()
-    except FileNotFoundError:
-        raise InputError(path, "file not found", _EXPECTED) from None
-    except IsADirectoryError:
-        raise InputError(path, "is a folder", _EXPECTED) from None
-    except OSError as err:
-        raise InputError(path, f"cannot read ({err.strerror})", _EXPECTED) from None
-    return loads(data, path)
+    from jsoft.files import read_bytes
+
+    return loads(read_bytes(path, _EXPECTED), path)

@@ -172,7 +172,7 @@ def test_wrong_format_missing_and_newer_files(tmp_path, good_bytes):
     version_1 = msgpack.packb("version") + msgpack.packb(1)
     newer = good_bytes.replace(version_1, msgpack.packb("version") + msgpack.packb(9), 1)
     assert "newer" in _expect_input_error(newer, tmp_path, "newer.msgpack")
-    with pytest.raises(InputError, match="file not found"):
+    with pytest.raises(InputError, match="no such file"):
         checkpoint.load(tmp_path / "nope.msgpack")
     with pytest.raises(InputError, match="is a folder"):
         checkpoint.load(tmp_path)
