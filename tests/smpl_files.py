@@ -66,20 +66,27 @@ def smpl_dict(seed=0, dense_regressor=False, chumpy=True):
     return d, reg
 
 
-def write_smpl_pkl(path, seed=0, dense_regressor=False, legacy_csc_module=True):
-    d, reg = smpl_dict(seed, dense_regressor)
-    pkg, mod, Ch = _fake_chumpy()
+def smpl_pkl_bytes(d: dict) -> bytes:
+    """d pickled like the official SMPL files: protocol 2, an ndarray shapedirs as a chumpy Ch."""
+    pkg, mod, ch = _fake_chumpy()
     saved = {n: sys.modules.get(n) for n in ("chumpy", "chumpy.ch")}
     sys.modules["chumpy"], sys.modules["chumpy.ch"] = pkg, mod
     try:
-        d = dict(d, shapedirs=Ch(d["shapedirs"]))
-        raw = pickle.dumps(d, protocol=2)
+        d = dict(d)
+        if isinstance(d.get("shapedirs"), np.ndarray):
+            d["shapedirs"] = ch(d["shapedirs"])
+        return pickle.dumps(d, protocol=2)
     finally:
         for n, m in saved.items():
             if m is None:
                 sys.modules.pop(n, None)
             else:
                 sys.modules[n] = m
+
+
+def write_smpl_pkl(path, seed=0, dense_regressor=False, legacy_csc_module=True):
+    d, reg = smpl_dict(seed, dense_regressor)
+    raw = smpl_pkl_bytes(d)
     if legacy_csc_module and not dense_regressor:
         # Current scipy pickles the class as scipy.sparse._csc; the 2014 files name scipy.sparse.csc.
         assert b"scipy.sparse._csc" in raw

@@ -20,9 +20,7 @@ import gzip
 import io
 import itertools
 import os
-import pickle
 import signal
-import sys
 from datetime import timedelta
 
 import msgpack
@@ -40,7 +38,7 @@ from jsoft.body.io import validate
 from jsoft.body.toy import toy_body
 from jsoft.errors import InputError
 from jsoft.motion import load_amass, load_bvh
-from smpl_files import _fake_chumpy, smpl_dict
+from smpl_files import smpl_dict, smpl_pkl_bytes
 from test_motion_bvh import SMALL as BVH_TEXT
 
 EXAMPLES = int(os.environ.get("JSOFT_FUZZ_EXAMPLES", "60"))  # raise it for a longer hunt
@@ -69,24 +67,6 @@ def hard_timeout(seconds: float):
 
 # ---------------------------------------------------------------------------------------------
 # valid files
-
-def smpl_pkl_bytes(d: dict) -> bytes:
-    """d pickled like the official SMPL files: protocol 2, shapedirs as chumpy Ch, sparse regressor."""
-    pkg, mod, ch = _fake_chumpy()
-    saved = {n: sys.modules.get(n) for n in ("chumpy", "chumpy.ch")}
-    sys.modules["chumpy"], sys.modules["chumpy.ch"] = pkg, mod
-    try:
-        d = dict(d)
-        if isinstance(d.get("shapedirs"), np.ndarray):
-            d["shapedirs"] = ch(d["shapedirs"])
-        return pickle.dumps(d, protocol=2)
-    finally:
-        for n, m in saved.items():
-            if m is None:
-                sys.modules.pop(n, None)
-            else:
-                sys.modules[n] = m
-
 
 def npz_bytes(arrays: dict, compressed: bool = False) -> bytes:
     buf = io.BytesIO()

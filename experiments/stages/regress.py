@@ -150,7 +150,7 @@ def train(records, rcfg: dict, seed: int, ckpt_dir: Path | None, epochs: int | N
     from jsoft.train import TrainConfig, fit
 
     data = windows(records, rcfg["window"], rcfg["warmup"], rcfg["stride"])
-    if rcfg.get("betas"):
+    if rcfg["betas"]:
         data["beta"] = data["beta"][:, : rcfg["betas"]]
     config = regressor.RegressorConfig(hidden=rcfg["hidden"])
     key = jax.random.key(seed)
@@ -185,21 +185,23 @@ def transfer(records, rcfg: dict, seed: int, ckpt_root: Path | None, resume: boo
     new = []
     for k, b in enumerate(subjects):
         own = [r for r in bar if r["subject"] == b]
-        done = {r["motion"] for r in own}
+        own_motions = {r["motion"] for r in own}
+        done = set(own_motions)
         params, _ = train(own, rcfg, seed + 1000 + k, None if ckpt_root is None else ckpt_root / f"R_{b}",
                           epochs=rcfg["subject_epochs"], desc=f"R_{b}", resume=resume,
                           batch_size=rcfg["subject_batch_size"])
         beta_b = own[0]["beta"]
         others = [r for r in bar if r["subject"] != b]
-        if rcfg.get("transfer_per_subject"):  # a seeded subset: synthetic data must not drown the captured
+        cap = rcfg["transfer_per_subject"] or len(others)
+        if rcfg["transfer_per_subject"]:  # a seeded subset: synthetic data must not drown the captured
             order = np.random.default_rng(seed + 2000 + k).permutation(len(others))
             others = [others[i] for i in order]
-        made = 0
         for r in others:
-            if r["motion"] in done or made >= (rcfg.get("transfer_per_subject") or len(others)):
+            if r["motion"] in done:
                 continue
+            if len(done) - len(own_motions) >= cap:
+                break
             done.add(r["motion"])
-            made += 1
             z = predict_codes(params, r["gamma"][None], beta_b[None])[0]
             new.append({"name": f"{b}_{r['motion']}~from_{r['subject']}", "subject": b, "motion": r["motion"],
                         "gamma_bar": r["gamma_bar"], "gamma_raw": r["gamma_raw"], "beta": beta_b, "z": z,
@@ -214,7 +216,7 @@ def cached_transfer(records, rcfg: dict, seed: int, folder: Path, resume: bool =
     path = folder / "transferred.npz"
     keys = ("gamma_bar", "gamma_raw", "beta", "z", "mask")
     # What the transferred sequences depend on besides the records: a cache made with other settings is redone.
-    settings = {k: rcfg.get(k) for k in ("hidden", "window", "warmup", "stride", "learning_rate", "clip_norm", "betas",
+    settings = {k: rcfg[k] for k in ("hidden", "window", "warmup", "stride", "learning_rate", "clip_norm", "betas",
                                          "subject_epochs", "subject_batch_size", "transfer_per_subject")}
     settings["seed"] = seed
     if resume and path.exists():
