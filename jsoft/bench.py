@@ -308,6 +308,7 @@ class ModelSizes(NamedTuple):
     soft_hidden: int = 256
     soft_units: int = 2
     reg_hidden: int = 256
+    reg_ar_order: int = 4  # the default regress config's autoregressive path
 
 
 TINY = ModelSizes(pose_latent=4, pose_hidden=16, pose_units=1, mesh_pcs=8, soft_latent=4, soft_hidden=8,
@@ -361,12 +362,14 @@ def build_model(body, sizes: ModelSizes = ModelSizes(), seed: int = 0) -> dict:
     z = codes[np.arange(2 * 60) % n].reshape(2, 60, -1)
     # One compiled call instead of dozens of eagerly dispatched small ops (QR of the GRU kernels, statistics).
     reg_init = jax.jit(regressor.init, static_argnums=1)
-    reg_params = reg_init(k_reg, regressor.RegressorConfig(hidden=sizes.reg_hidden), gamma, beta, z)
+    reg_params = reg_init(k_reg, regressor.RegressorConfig(hidden=sizes.reg_hidden, ar_order=sizes.reg_ar_order),
+                          gamma, beta, z)
     return {"pose_ae": pose_params, "regressor": reg_params, "soft_ae": soft_params}
 
 
 def model_summary(params: dict) -> dict:
     """Sizes that set the cost: parameter counts per network and the decoder's last layer."""
+    from jsoft import nn
     from jsoft.models import regressor, soft_ae
 
     count = {k: int(sum(np.size(x) for x in jax.tree_util.tree_leaves(v))) for k, v in params.items()}
@@ -374,7 +377,8 @@ def model_summary(params: dict) -> dict:
     weights = {k: int(sum(np.size(x) * np.dtype(x.dtype).itemsize for x in jax.tree_util.tree_leaves(v)))
                for k, v in params.items()}
     return {"params": count, "param_bytes": weights, "vertices": soft_ae.num_vertices(params["soft_ae"]),
-            "soft_latent": soft_ae.latent_dim(params["soft_ae"]), "gru_hidden": regressor.state_size(params["regressor"]),
+            "soft_latent": soft_ae.latent_dim(params["soft_ae"]), "gru_hidden": nn.gru_hidden_size(params["regressor"]["gru"]),
+            "ar_order": regressor.ar_order(params["regressor"]),
             "pose_latent": int(params["pose_ae"]["e_pose"]["out"]["w"].shape[1]) if "pose_ae" in params else None,
             "gamma_dim": int(params["regressor"]["norm"]["gamma"]["mean"].shape[0]),
             "decoder_last_layer": {"shape": [int(s) for s in w.shape], "mb_float32": w.size * 4 / 1e6}}

@@ -26,7 +26,7 @@ def test_all_on_quick_config_writes_the_report(tmp_path):
     assert "mesh_error_mm" in metrics["pose"] and "train_s" in metrics["regress"]
     ev = metrics["eval"]
     models = {r["model"] for r in ev["errors"]}
-    assert {"zero", "dyna", "raw_theta", "theta_bar", "transfer", "full"} <= models
+    assert {"zero", "dyna", "raw_theta", "theta_bar", "transfer", "theta_bar_transfer", "gru_only", "full"} <= models
     assert {r["split"] for r in ev["errors"]} <= {"new_motion", "new_body", "new_both"}
     assert set(ev["speed_vs_beta1"]) >= {"beta1", "truth", "full", "dyna"}
     assert set(ev["runtime_ms"]) >= {"pose_encoder", "regressor", "decoder", "total"}

@@ -12,7 +12,8 @@ from run_fixture import make_run
 CONFIG = {
     "ae": {"latent": 4, "sizes": [4], "hidden": 16, "units": 1, "epochs": 2, "batch_size": 64, "frame_stride": 2},
     "pose": {"latent": 4, "hidden": 32, "residual_units": 1, "mesh_pcs": 16, "epochs": 1, "stride": 30, "basis_poses": 200},
-    "regress": {"hidden": 16, "epochs": 2, "batch_size": 4, "window": 24, "warmup": 4, "stride": 12, "subject_epochs": 1},
+    "regress": {"hidden": 16, "epochs": 2, "batch_size": 4, "window": 24, "warmup": 4, "stride": 12, "subject_epochs": 1,
+                "transfer": True},
 }
 
 

@@ -10,7 +10,7 @@ import numpy as np
 
 DEFAULTS = {
     "eval": {
-        "variants": ["raw_theta", "theta_bar", "transfer", "full"],
+        "variants": ["raw_theta", "theta_bar", "transfer", "theta_bar_transfer", "gru_only", "full"],
         "dyna_latent": 50,
         "beta1": [-2.5, -2.0, -1.5, -1.0, -0.5, 0.0, 0.5],
         "speed_sequences": 2,  # test sequences for the speed-vs-beta[1] curve
@@ -22,12 +22,16 @@ DEFAULTS = {
     }
 }
 
-# Regressor switches of each ablation (Figure 7): pose input and motion transfer.
+# Regressor switches of each ablation over the run's regress config: the pose input and motion transfer
+# (Figure 7), and the paper's regressor without our autoregressive path. "full" is the run's own model
+# (model.msgpack); a variant whose switches are the config's reuses it instead of training a copy.
 VARIANTS = {
     "raw_theta": {"raw_theta": True, "transfer": False},
     "theta_bar": {"raw_theta": False, "transfer": False},
     "transfer": {"raw_theta": True, "transfer": True},
-    "full": {"raw_theta": False, "transfer": True},
+    "theta_bar_transfer": {"raw_theta": False, "transfer": True},
+    "gru_only": {"ar_order": 0},
+    "full": {},
 }
 FPS = 60.0
 
@@ -198,6 +202,8 @@ def plot_speed(curves: dict, path: Path) -> None:
     fig, ax = plt.subplots(figsize=(6, 3.6))
     styles = {"truth": ("k", "-", "simulator truth"), "full": ("#d6278e", "-", "full (ours)"),
               "transfer": ("#2a9d8f", "--", "motion transfer only"), "theta_bar": ("#e9c46a", "--", "theta_bar only"),
+              "theta_bar_transfer": ("#f4a261", "--", "theta_bar + transfer"),
+              "gru_only": ("#9b5de5", ":", "GRU only (paper's regressor)"),
               "raw_theta": ("#8d99ae", ":", "raw theta"), "dyna": ("#1d3557", "-.", "Dyna-style baseline")}
     for key, (c, ls, label) in styles.items():
         if key in curves:
@@ -354,10 +360,13 @@ def claims_of(errors, curves) -> list[str]:
                        f"{curves['beta1'][-1]} (range ratio {c.max() / max(c.min(), 1e-9):.2f}), "
                        f"{'monotone' if mono else 'not monotone'}.")
     if "full" in curves and "dyna" in curves:
-        wf = max(curves["full"]) - min(curves["full"])
-        wd = max(curves["dyna"]) - min(curves["dyna"])
-        out.append(f"range of speeds: full {wf:.1f} mm/s vs Dyna-style {wd:.1f} mm/s: "
-                   f"{'wider (reproduced)' if wf > wd else 'NOT wider'}.")
+        span = {m: max(curves[m]) - min(curves[m]) for m in ("full", "dyna", "truth") if m in curves}
+        ratio = {m: max(curves[m]) / max(min(curves[m]), 1e-9) for m in span}
+        truth = f", simulator truth {span['truth']:.1f} mm/s (x{ratio['truth']:.2f})" if "truth" in span else ""
+        out.append(f"range of speeds (max - min, and max / min): full {span['full']:.1f} mm/s (x{ratio['full']:.2f}) "
+                   f"vs Dyna-style {span['dyna']:.1f} mm/s (x{ratio['dyna']:.2f}){truth}: "
+                   f"{'wider' if span['full'] > span['dyna'] else 'NOT wider'} in mm/s, "
+                   f"{'wider' if ratio['full'] > ratio['dyna'] else 'NOT wider'} as a ratio.")
     return out
 
 
@@ -387,10 +396,11 @@ def run(args: argparse.Namespace) -> int:
         dyna, dyna_report = dyna_model(run_dir, body, splits["sequences"]["train"], e["dyna_latent"], cfg["seed"])
     models["dyna"] = dyna
     timings["dyna_fit_s"] = t.s
-    records = None
+    records, transfer_redone = None, False
     for variant in e["variants"]:
-        path = run_dir / "model.msgpack" if variant == "full" else run_dir / "ablations" / variant / "model.msgpack"
-        if not path.exists() or args.force and variant != "full":
+        same = all(cfg["regress"][k] == v for k, v in VARIANTS[variant].items())
+        path = run_dir / "model.msgpack" if same else run_dir / "ablations" / variant / "model.msgpack"
+        if not path.exists() or args.force and not same:
             if records is None:
                 soft, _ = api.load(run_dir / "soft_ae.msgpack")
                 pose, _ = api.load(run_dir / "pose_ae.msgpack")
@@ -398,7 +408,10 @@ def run(args: argparse.Namespace) -> int:
                                                    cfg["regress"]["mirror"])
             print(f"eval: training ablation '{variant}'", flush=True)
             with Timer() as t:
-                regress.train_variant(run_dir, cfg, body, VARIANTS[variant], path.parent, force=args.force, records=records)
+                rcfg = dict(cfg["regress"], **VARIANTS[variant])
+                regress.train_variant(run_dir, cfg, body, VARIANTS[variant], path.parent, force=args.force, records=records,
+                                      redo_transfer=args.force and not transfer_redone)
+                transfer_redone |= rcfg["transfer"] and args.force
             timings[f"{variant}_train_s"] = t.s
         params, _ = api.load(path)
         models[variant] = regressor_model(params)

@@ -13,14 +13,19 @@ import numpy as np
 DEFAULTS = {
     "regress": {
         "hidden": 128,  # GRU width (the paper gives none; a step costs 0.65x that of 256 here)
-        "epochs": 40,  # the paper's 100 at batch 10 is ~3 h here with motion transfer
+        "epochs": 40,  # more overfit the default run's 96 sequences: 100 / 400 epochs gave 1.74 / 1.82 mm on new
+                       # motions (GRU alone, 1.69 at 40); with the AR path 100 gave 1.67 against 1.60 at 40
         "batch_size": 16,  # windows per batch
         "learning_rate": 1.0e-3,
         "window": 240,  # frames per training window (4 s at 60 fps)
         "warmup": 30,  # frames at a window's start (mid-sequence) left out of the loss while the state settles
         "stride": 240,  # step between window starts (the last window of a sequence ends at its end)
         "raw_theta": False,  # ablation: raw joint rotations instead of theta_bar
-        "transfer": True,  # motion transfer across subjects (SoftSMPL Sec. 5.2)
+        # Motion transfer across subjects (SoftSMPL Sec. 5.2). Off: on the default run it made every held-out
+        # split worse, with the AR path (new motion / new body / both, truth inputs, mm: 1.55 / 1.27 / 1.52
+        # without; 1.64 / 1.31 / 1.57 with; 1.59 / 1.29 / 1.53 with 2 per subject; 1.60 / 1.28 / 1.55 with
+        # the synthetic frames weighted 0.25) and without it (1.69 / 1.35 / 1.65 vs 1.64 / 1.43 / 1.61).
+        "transfer": False,
         "mirror": True,  # left-right mirrored copies of every training sequence
         # Each subject-specific regressor R_B (motion transfer) sees only its subject's ~20 windows: small
         # batches and many epochs, or it is undertrained (40 one-batch epochs made transfer hurt: held-out
@@ -36,6 +41,11 @@ DEFAULTS = {
         # sequences beside 96 captured ones made the held-out error 1.90 mm, worse than zero offsets; 6 gave
         # 1.44 mm against 1.47 mm without transfer).
         "transfer_per_subject": 6,
+        # Past codes the linear autoregressive path reads (0: the paper's GRU alone). The GRU alone smooths
+        # the jiggle away (mean offset speed a third of the truth's) and lost to the Dyna-style AR(2)
+        # baseline; with the path (ridge-initialised, trained with the GRU) 2 / 4 / 6 past codes gave
+        # 1.60 / 1.55 / 1.55 mm on new motions (Dyna-style 1.59, GRU alone 1.69).
+        "ar_order": 4,
     }
 }
 
@@ -47,6 +57,8 @@ def check_config(cfg: dict) -> str | None:
     for key in ("hidden", "epochs", "batch_size", "window", "stride", "subject_epochs", "subject_batch_size"):
         if r[key] < 1:
             return f"'regress.{key}' = {r[key]} (expected at least 1)"
+    if r["ar_order"] < 0:
+        return f"'regress.ar_order' = {r['ar_order']} (expected 0, the paper's GRU alone, or a number of past codes)"
     for key in ("betas", "transfer_per_subject"):
         if r[key] is not None and (not isinstance(r[key], int) or isinstance(r[key], bool) or r[key] < 1):
             return f"'regress.{key}' = {r[key]!r} (expected a positive integer or null)"
@@ -152,11 +164,13 @@ def train(records, rcfg: dict, seed: int, ckpt_dir: Path | None, epochs: int | N
     data = windows(records, rcfg["window"], rcfg["warmup"], rcfg["stride"])
     if rcfg["betas"]:
         data["beta"] = data["beta"][:, : rcfg["betas"]]
-    config = regressor.RegressorConfig(hidden=rcfg["hidden"])
+    config = regressor.RegressorConfig(hidden=rcfg["hidden"], ar_order=rcfg["ar_order"])
     key = jax.random.key(seed)
     # Normalisation statistics from valid frames only (padding would pull the means to zero).
     valid = data["mask"] > 0
     params = regressor.init(key, config, data["gamma"][valid][None], data["beta"], data["z"][valid][None])
+    if config.ar_order:
+        params, _ = regressor.init_autoregression(params, data)
     tc = TrainConfig(epochs=epochs or rcfg["epochs"], batch_size=min(batch_size or rcfg["batch_size"], len(data["gamma"])),
                      learning_rate=rcfg["learning_rate"], clip_norm=rcfg["clip_norm"], seed=seed,
                      schedule="cosine", final_lr_scale=0.1, checkpoint_every=500)
@@ -210,15 +224,18 @@ def transfer(records, rcfg: dict, seed: int, ckpt_root: Path | None, resume: boo
 
 
 def cached_transfer(records, rcfg: dict, seed: int, folder: Path, resume: bool = True):
-    """`transfer`, stored in folder/transferred.npz so every variant of a run reuses the same sequences."""
+    """`transfer`, stored in folder/transferred-<settings hash>.npz so every variant of a run that trains its
+    subject regressors the same way reuses the same sequences (and variants that differ keep theirs)."""
+    import hashlib
+
     from jsoft.files import read_npz, save_npz
 
-    path = folder / "transferred.npz"
     keys = ("gamma_bar", "gamma_raw", "beta", "z", "mask")
-    # What the transferred sequences depend on besides the records: a cache made with other settings is redone.
+    # What the transferred sequences depend on besides the records.
     settings = {k: rcfg[k] for k in ("hidden", "window", "warmup", "stride", "learning_rate", "clip_norm", "betas",
-                                         "subject_epochs", "subject_batch_size", "transfer_per_subject")}
+                                         "subject_epochs", "subject_batch_size", "transfer_per_subject", "ar_order")}
     settings["seed"] = seed
+    path = folder / f"transferred-{hashlib.sha1(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:10]}.npz"
     if resume and path.exists():
         d = read_npz(path, "transferred sequences written by the regress stage")
         meta = json.loads(str(d["meta"]))
@@ -242,8 +259,11 @@ def assemble(soft_params, pose_params, reg_params, raw_theta: bool) -> dict:
 
 
 def train_variant(run: Path, cfg: dict, body, overrides: dict | None = None, out_dir: Path | None = None,
-                  force: bool = False, records=None) -> dict:
-    """Train one regressor variant (the full model, or an ablation via overrides) and write its model file."""
+                  force: bool = False, records=None, redo_transfer: bool | None = None) -> dict:
+    """Train one regressor variant (the full model, or an ablation via overrides) and write its model file.
+
+    force retrains from scratch; the transferred sequences are redone too unless redo_transfer is False
+    (variants of one eval run share them)."""
     from experiments.common import Timer
     from jsoft import api, distributed
     from jsoft.data.store import read_splits
@@ -261,7 +281,7 @@ def train_variant(run: Path, cfg: dict, body, overrides: dict | None = None, out
             records = [r for r in records if not r["name"].endswith("~mirror")]
     with Timer() as t_transfer:
         extra = cached_transfer(records, rcfg, cfg["seed"], run / "logs" / f"transfer{'' if rcfg['mirror'] else '_nomirror'}",
-                                resume=not force) if rcfg["transfer"] else []
+                                resume=not (force if redo_transfer is None else redo_transfer)) if rcfg["transfer"] else []
     with Timer() as t_train:
         params, history = train(with_gamma(records + extra, rcfg["raw_theta"]), rcfg, cfg["seed"],
                                 out_dir / "logs" / "regress_ckpt", resume=not force,
