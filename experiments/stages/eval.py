@@ -291,7 +291,12 @@ def write_report(run: Path, metrics: dict, renders: dict, claims: list[str]) -> 
     lines += [f"- {c}" for c in claims] + [""]
     lines += ["## Errors on held-out data (mean per-vertex, mm)", "",
               "`new_motion`: training subjects, motions they never performed; `new_body`: test subjects; "
-              "`new_both`: test subjects performing motions no training subject performed.", ""]
+              "`new_both`: test subjects performing motions no training subject performed.", "",
+              "Models: `zero` plain skinning; `dyna` the Dyna-style AR(2) baseline; `full` this run's model (its "
+              "`regress` config; a variant with the same switches is that model); the others retrain it with: "
+              "`raw_theta` raw joint rotations instead of theta_bar, no motion transfer; `theta_bar` theta_bar, no "
+              "transfer; `transfer` raw rotations with transfer; `theta_bar_transfer` theta_bar with transfer (the "
+              "paper's recipe); `gru_only` without the linear autoregressive path (the paper's regressor).", ""]
     splits = sorted({r["split"] for r in ev["errors"]})
     models = list(dict.fromkeys(r["model"] for r in ev["errors"]))
     rows = []
@@ -367,6 +372,11 @@ def claims_of(errors, curves) -> list[str]:
                    f"vs Dyna-style {span['dyna']:.1f} mm/s (x{ratio['dyna']:.2f}){truth}: "
                    f"{'wider' if span['full'] > span['dyna'] else 'NOT wider'} in mm/s, "
                    f"{'wider' if ratio['full'] > ratio['dyna'] else 'NOT wider'} as a ratio.")
+        if span["full"] <= span["dyna"]:
+            out.append("(The Dyna-style baseline's coefficients are linear in the simulator's own fatness variable "
+                       "phi, which sets the simulated tissue's thickness and frequencies, so its "
+                       "range follows the simulator's rather than being attenuated as in the paper; compare each "
+                       "range with the truth's.)")
     return out
 
 
