@@ -21,10 +21,11 @@ DEFAULTS = {
         "warmup": 30,  # frames at a window's start (mid-sequence) left out of the loss while the state settles
         "stride": 240,  # step between window starts (the last window of a sequence ends at its end)
         "raw_theta": False,  # ablation: raw joint rotations instead of theta_bar
-        # Motion transfer across subjects (SoftSMPL Sec. 5.2). Off: on the default run it made every held-out
-        # split worse, with the AR path (new motion / new body / both, truth inputs, mm: 1.55 / 1.27 / 1.52
-        # without; 1.64 / 1.31 / 1.57 with; 1.59 / 1.29 / 1.53 with 2 per subject; 1.60 / 1.28 / 1.55 with
-        # the synthetic frames weighted 0.25) and without it (1.69 / 1.35 / 1.65 vs 1.64 / 1.43 / 1.61).
+        # Motion transfer across subjects (SoftSMPL Sec. 5.2). Off: with the AR path it made every held-out
+        # split of the default run worse (new motion / new body / both, truth inputs, mm: 1.55 / 1.27 / 1.52
+        # without; 1.64 / 1.31 / 1.57 with; 1.59 / 1.29 / 1.53 with 2 per subject and linear subject models;
+        # 1.60 / 1.28 / 1.55 with the synthetic frames' loss weighted 0.25). For the GRU alone it helped new
+        # motions and hurt new bodies (1.69 / 1.35 / 1.65 without, 1.64 / 1.43 / 1.61 with).
         "transfer": False,
         "mirror": True,  # left-right mirrored copies of every training sequence
         # Each subject-specific regressor R_B (motion transfer) sees only its subject's ~20 windows: small
