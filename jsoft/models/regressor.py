@@ -103,7 +103,7 @@ def _ar_step(params, w, past, u):
     """z_t = u_t + sum_k A_k(beta) z_{t-k}: past (..., order, L) newest first -> (z_t (..., L), new past).
 
     The past codes meet the (1 + B) shared coefficient sets in one matmul, then the set weights mix the
-    results: many avatars with different shapes then read 4 (1 + B) L^2 numbers, not one A each.
+    results: many avatars with different shapes then read order (1 + B) L^2 numbers, not one A each.
     """
     a = params["ar"]["a"]
     order, latent, s = a.shape[:3]
