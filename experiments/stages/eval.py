@@ -418,10 +418,9 @@ def run(args: argparse.Namespace) -> int:
                                                    cfg["regress"]["mirror"])
             print(f"eval: training ablation '{variant}'", flush=True)
             with Timer() as t:
-                rcfg = dict(cfg["regress"], **VARIANTS[variant])
                 regress.train_variant(run_dir, cfg, body, VARIANTS[variant], path.parent, force=args.force, records=records,
                                       redo_transfer=args.force and not transfer_redone)
-                transfer_redone |= rcfg["transfer"] and args.force
+            transfer_redone |= args.force and dict(cfg["regress"], **VARIANTS[variant])["transfer"]
             timings[f"{variant}_train_s"] = t.s
         params, _ = api.load(path)
         models[variant] = regressor_model(params)

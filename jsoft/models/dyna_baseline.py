@@ -56,13 +56,21 @@ def _unpack(w, latent, nx):
     return out
 
 
+def ar_spectral_radius(a) -> float:
+    """Largest |eigenvalue| of the companion matrix of z_t = sum_k A_k z_{t-k}, a (order, L, L): < 1 is stable."""
+    a = np.asarray(a, np.float64)
+    order, n = a.shape[0], a.shape[1]
+    comp = np.zeros((order * n, order * n))
+    comp[:n] = np.concatenate(list(a), 1)
+    comp[n:, :-n] = np.eye((order - 1) * n)
+    return float(np.max(np.abs(np.linalg.eigvals(comp))))
+
+
 def spectral_radius(params, phi: float) -> float:
     """Largest |eigenvalue| of the AR companion matrix [[A1, A2], [I, 0]] at fatness phi."""
     a1 = np.asarray(params["A1_0"]) + phi * np.asarray(params["A1_1"])
     a2 = np.asarray(params["A2_0"]) + phi * np.asarray(params["A2_1"])
-    n = a1.shape[0]
-    comp = np.block([[a1, a2], [np.eye(n), np.zeros((n, n))]])
-    return float(np.max(np.abs(np.linalg.eigvals(comp))))
+    return ar_spectral_radius(np.stack([a1, a2]))
 
 
 def rollout_codes(params, x, phi, z_init=None):

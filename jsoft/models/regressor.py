@@ -84,13 +84,6 @@ def _ar_weights(params, bn):
     return jnp.concatenate([jnp.ones(bn.shape[:-1] + (1,), bn.dtype), bn], -1)
 
 
-def _ar_coefficients(params, bn):
-    """A (..., order, L, L), B (..., D, L), c (..., L) at normalised shape bn (..., B): M_0 + sum_b bn_b M_b."""
-    w, ar = _ar_weights(params, bn), params["ar"]
-    return (jnp.einsum("...s,kjsi->...kij", w, ar["a"]), jnp.einsum("...s,dsl->...dl", w, ar["b"]),
-            jnp.einsum("...s,sl->...l", w, ar["c"]))
-
-
 def _ar_drive(params, g_in, w):
     """B(beta) x_t + c(beta) (..., T, L) for normalised x (..., T, D) and set weights w (..., 1 + B)."""
     ar = params["ar"]
@@ -123,7 +116,8 @@ def init_autoregression(params, data, ridges=(1e-3, 1e-2, 1e-1, 1.0), max_radius
     """
     order = ar_order(params)
     g, bn = (np.asarray(x, np.float64) for x in _normalised(params, data["gamma"], data["beta"]))
-    zn = (np.asarray(data["z"]) - np.asarray(params["norm"]["z"]["mean"])) / np.asarray(params["norm"]["z"]["std"])
+    z, z_std = np.asarray(data["z"]), np.asarray(params["norm"]["z"]["std"])
+    zn = (z - np.asarray(params["norm"]["z"]["mean"])) / z_std
     m = np.asarray(data["mask"]) > 0
     n, w, latent = zn.shape
     keep = m[:, order:].copy()
@@ -133,9 +127,9 @@ def init_autoregression(params, data, ridges=(1e-3, 1e-2, 1e-1, 1.0), max_radius
         past.append(zn[:, order - k: w - k])
     ones = np.ones(keep.shape + (1,))
     base = np.concatenate(past + [g[:, order:], ones], -1)[keep]  # rows [z_{t-1} .. z_{t-order}, x_t, 1]
-    shape = np.concatenate([np.ones((n, 1)), bn], -1)
-    rows = (base[:, None, :] * np.broadcast_to(shape[:, None, :], keep.shape + shape.shape[-1:])[keep][..., None]
-            ).reshape(len(base), -1)
+    shape = np.concatenate([np.ones((n, 1)), bn], -1)  # set weights [1, bn] of each window
+    row_shape = np.broadcast_to(shape[:, None, :], keep.shape + shape.shape[-1:])[keep]
+    rows = (row_shape[:, :, None] * base[:, None, :]).reshape(len(base), -1)  # one block per coefficient set
     target = zn[:, order:][keep]
     gram, rhs = rows.T @ rows, rows.T @ target
     scale = np.trace(gram) / len(gram)
@@ -151,13 +145,11 @@ def init_autoregression(params, data, ridges=(1e-3, 1e-2, 1e-1, 1.0), max_radius
         sol = np.linalg.solve(gram + lam * scale * np.eye(len(gram)), rhs).reshape(shape.shape[-1], -1, latent)
         ar = {"a": sol[:, : order * latent].reshape(-1, order, latent, latent).transpose(1, 2, 0, 3),
               "b": sol[:, order * latent: order * latent + d].transpose(1, 0, 2), "c": sol[:, -1]}
-        ar = {**{k: jnp.asarray(v, jnp.float32) for k, v in ar.items()}, "lo": params["ar"]["lo"], "hi": params["ar"]["hi"]}
+        ar = {**params["ar"], **{k: jnp.asarray(v, jnp.float32) for k, v in ar.items()}}
         radius = max(companion_radius({"ar": ar}, b) for b in shapes)
         err = np.inf
         if radius < max_radius:
-            pred = (np.asarray(run({**silent, "ar": ar})) - np.asarray(params["norm"]["z"]["mean"])) / np.asarray(
-                params["norm"]["z"]["std"])
-            err = float(np.mean((pred - zn)[m] ** 2))
+            err = float(np.mean(((np.asarray(run({**silent, "ar": ar})) - z) / z_std)[m] ** 2))
         report["candidates"].append({"ridge": lam, "rollout_mse": err, "spectral_radius": radius})
         if np.isfinite(err) and (best is None or err < best[0]):
             best = (err, lam, ar)
@@ -169,12 +161,10 @@ def init_autoregression(params, data, ridges=(1e-3, 1e-2, 1e-1, 1.0), max_radius
 
 def companion_radius(params, bn) -> float:
     """Largest |eigenvalue| of the autoregression's companion matrix at normalised shape bn (B,)."""
-    a = np.asarray(_ar_coefficients(params, jnp.asarray(bn, jnp.float32))[0], np.float64)  # (order, L, L)
-    order, latent = a.shape[0], a.shape[1]
-    comp = np.zeros((order * latent, order * latent))
-    comp[:latent] = np.concatenate(list(a), 1)
-    comp[latent:, :-latent] = np.eye((order - 1) * latent)
-    return float(np.max(np.abs(np.linalg.eigvals(comp))))
+    from jsoft.models.dyna_baseline import ar_spectral_radius
+
+    w = np.asarray(_ar_weights(params, jnp.asarray(bn, jnp.float32)), np.float64)
+    return ar_spectral_radius(np.einsum("s,kjsi->kij", w, np.asarray(params["ar"]["a"], np.float64)))
 
 
 def _inputs(params, g, bn, config: RegressorConfig):
@@ -237,16 +227,15 @@ def apply(params, gamma, beta, h0=None, config: RegressorConfig = RegressorConfi
 
 def step(params, state, gamma_t, beta, config: RegressorConfig = RegressorConfig()):
     """One streaming step: state (..., S), gamma_t (..., D), beta (..., B) -> (new state, code (..., L))."""
-    g_in, bn = _normalised(params, gamma_t[..., None, :], beta)
-    g_in = g_in[..., 0, :]
-    h = _inputs(params, g_in[..., None, :], bn, config)[..., 0, :]
+    g_in, bn = _normalised(params, gamma_t[..., None, :], beta)  # g_in (..., 1, D): a sequence of one frame
+    h = _inputs(params, g_in, bn, config)[..., 0, :]
     h_gru, past = _split_state(params, state)
     g = nn.apply_gru_cell(params["gru"], h_gru, h)
     y = _readout(params, g, h, config)
     if not ar_order(params):
         return g, _denormalise(params, y)
     w = _ar_weights(params, bn)
-    zn, past = _ar_step(params, w, past, y + _ar_drive(params, g_in[..., None, :], w)[..., 0, :])
+    zn, past = _ar_step(params, w, past, y + _ar_drive(params, g_in, w)[..., 0, :])
     return jnp.concatenate([g, past.reshape(past.shape[:-2] + (-1,))], -1), _denormalise(params, zn)
 
 
