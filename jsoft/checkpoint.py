@@ -19,16 +19,15 @@ strings, bytes or None; containers must be dicts with string keys. Loaded arrays
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 import os
-import tempfile
 from typing import Any
 
 import msgpack
 import numpy as np
 
 from jsoft.errors import InputError
+from jsoft.files import read_bytes, to_jsonable, write_bytes
 
 FORMAT = "jsoft.checkpoint"
 VERSION = 1
@@ -39,97 +38,13 @@ _EXPECTED = "a jsoft checkpoint written by jsoft.checkpoint.save"
 
 
 # ---------------------------------------------------------------------------------------------
-# atomic writes
-
-def write_bytes(path: str | os.PathLike, data: bytes) -> None:
-    """Write `data` to `path` atomically: readers see the old file or the new one, never a part.
-
-    The bytes go to a temp file in the same folder (so the rename cannot cross file systems), are
-    fsync'ed, then `os.replace`d over `path`; the folder is fsync'ed so the rename itself survives
-    a power cut. On any error the temp file is removed and `path` is left as it was.
-    """
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix="." + os.path.basename(path) + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        # mkstemp creates 0600; give the file the permissions a plain open() would have.
-        mode = os.stat(path).st_mode & 0o777 if os.path.exists(path) else 0o644
-        os.chmod(tmp, mode)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    _fsync_dir(folder)
-
-
-def _fsync_dir(folder: str) -> None:
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:  # e.g. Windows cannot open folders; the rename is still atomic there
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def _plain(obj: Any) -> Any:
-    """JSON-ready copy: NamedTuples -> dicts, tuples -> lists, numpy/JAX scalars and arrays -> numbers/lists."""
-    if isinstance(obj, dict):
-        return {k if isinstance(k, str) else str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, tuple) and hasattr(obj, "_asdict"):
-        return _plain(obj._asdict())
-    if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if hasattr(obj, "__array__") and not isinstance(obj, (str, bytes)):
-        return np.asarray(obj).tolist()
-    return obj
-
-
-def write_json(path: str | os.PathLike, obj: Any, *, indent: int | None = 2) -> None:
-    """Write `obj` as JSON to `path` atomically; numpy/JAX scalars and arrays become numbers/lists,
-    NamedTuples (configs) objects. Other non-JSON types raise TypeError before anything is written."""
-    text = json.dumps(_plain(obj), indent=indent)
-    write_bytes(path, (text + "\n").encode("utf-8"))
-
-
-# ---------------------------------------------------------------------------------------------
 # encoding
 
-def _to_jsonable(obj: Any, where: str) -> Any:
-    """Meta as plain JSON types (numpy scalars -> Python, tuples -> lists, NamedTuples -> dicts)."""
-    if obj is None or isinstance(obj, (bool, str)):
-        return obj
-    if isinstance(obj, (int, np.integer)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        return float(obj)
-    if isinstance(obj, dict):
-        out = {}
-        for k, v in obj.items():
-            if not isinstance(k, str):
-                raise TypeError(f"checkpoint meta key {where}/{k!r} is not a string")
-            out[k] = _to_jsonable(v, f"{where}/{k}")
-        return out
-    if isinstance(obj, tuple) and hasattr(obj, "_asdict"):
-        return _to_jsonable(obj._asdict(), where)
-    if isinstance(obj, (list, tuple)):
-        return [_to_jsonable(v, f"{where}[{i}]") for i, v in enumerate(obj)]
-    if isinstance(obj, np.ndarray) and obj.ndim == 0:
-        return _to_jsonable(obj.item(), where)
-    raise TypeError(f"checkpoint meta value at {where or '/'} ({type(obj).__name__}) is not JSON-able")
+def _meta(meta) -> Any:
+    try:
+        return to_jsonable(dict(meta or {}), str_keys=False)
+    except TypeError as err:
+        raise TypeError(f"checkpoint meta: {err}") from None
 
 
 def _encode_tree(tree: Any, where: str) -> Any:
@@ -163,7 +78,7 @@ def _pack(obj: Any) -> bytes:
 
 def dumps(params: Any, meta: dict | None = None) -> bytes:
     """The bytes of a checkpoint file (see the module docstring)."""
-    body = b"".join([_pack("meta"), _pack(_to_jsonable(dict(meta or {}), "")),
+    body = b"".join([_pack("meta"), _pack(_meta(meta)),
                      _pack("params"), _pack(_encode_tree(params, ""))])
     header = {"format": FORMAT, "version": VERSION, "sha256": hashlib.sha256(body).hexdigest()}
     # A 3-entry map written by hand: header first, so its end (where the hashed bytes begin) is
@@ -275,6 +190,4 @@ def load(path: str | os.PathLike) -> tuple[dict, dict]:
     Raises InputError (one line: the file, what is wrong, what was expected) for a missing,
     truncated, corrupted or foreign file.
     """
-    from jsoft.files import read_bytes
-
     return loads(read_bytes(path, _EXPECTED), path)

@@ -43,7 +43,7 @@ from jsoft.errors import ConfigError, InputError, NumericalError
 LossFn = Callable[[Any, Any, jax.Array], "tuple[jax.Array, dict[str, jax.Array]]"]
 _SCHEDULES = ("constant", "cosine", "linear", "exponential")
 _CKPT_RE = re.compile(r"^step_(\d+)\.msgpack$")
-# What `checkpoint.write_bytes` names its temp file while writing step_N.msgpack (see _remove_stale_temps).
+# What `files.write_bytes` names its temp file while writing step_N.msgpack (see _remove_stale_temps).
 _TEMP_RE = re.compile(r"^\.step_\d+\.msgpack\..+\.tmp$")
 
 

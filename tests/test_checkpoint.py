@@ -9,7 +9,7 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from jsoft import checkpoint
+from jsoft import checkpoint, files
 from jsoft.errors import InputError
 
 try:
@@ -215,11 +215,11 @@ def test_failure_mid_write_leaves_old_file_intact(tmp_path, monkeypatch, fail_in
 
 def test_write_json_and_bytes_are_atomic_and_keep_permissions(tmp_path, monkeypatch):
     path = tmp_path / "sub" / "metrics.json"
-    checkpoint.write_json(path, {"ae": {"mm": np.float32(2.5), "dims": np.arange(3), "cfg": _Cfg()}})
+    files.write_json(path, {"ae": {"mm": np.float32(2.5), "dims": np.arange(3), "cfg": _Cfg()}})
     assert json.loads(path.read_text()) == {"ae": {"mm": 2.5, "dims": [0, 1, 2],
                                                    "cfg": {"latent": 50, "rates": [0.1, 0.2]}}}
     os.chmod(path, 0o640)
-    checkpoint.write_bytes(path, b"{}")
+    files.write_bytes(path, b"{}")
     assert path.read_bytes() == b"{}" and (os.stat(path).st_mode & 0o777) == 0o640
 
     def half_write_then_fail(fd):
@@ -227,6 +227,6 @@ def test_write_json_and_bytes_are_atomic_and_keep_permissions(tmp_path, monkeypa
 
     monkeypatch.setattr(checkpoint.os, "fsync", half_write_then_fail)
     with pytest.raises(OSError):
-        checkpoint.write_json(path, {"new": 1})
+        files.write_json(path, {"new": 1})
     monkeypatch.undo()
     assert path.read_bytes() == b"{}" and _no_temp_files(path.parent)

@@ -79,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
 
     import jsoft
     from jsoft.body import shaped
-    from jsoft.checkpoint import write_json
+    from jsoft.files import write_json
     from jsoft.viz import export as E
     from jsoft.viz.viewer import FPS, read_motion
 

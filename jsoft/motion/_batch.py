@@ -1,47 +1,10 @@
-"""Run jitted per-frame maths on clips of any length without recompiling for every length.
-
-Eager jax.numpy compiles each primitive for each new shape (clips of 28 different lengths cost
-seconds), and even jitting once per power-of-two length class costs a compile per class. Here the
-frame axis is cut into fixed-size chunks (the last one padded), so each function compiles once.
-"""
+"""Numpy-in, numpy-out rotation conversions for the motion readers, on `jsoft.chunks.framewise`
+(one compile whatever the clip length)."""
 from __future__ import annotations
 
-import functools
-
-import jax
 import numpy as np
 
-
-@functools.lru_cache(maxsize=None)
-def _jitted(fn, static):
-    return jax.jit(functools.partial(fn, **dict(static)))
-
-
-def framewise(fn, *arrays, chunk: int = 16384, **static):
-    """fn(*arrays, **static) where every array's axis 0 is independent rows (frames); numpy outputs.
-
-    Rows are processed `chunk` at a time; padding repeats the last row (valid rotations, no NaNs).
-    `static` must be hashable (tuples, str, numbers).
-    """
-    n = int(np.shape(arrays[0])[0])
-    arrays = [np.asarray(a) for a in arrays]
-    for a in arrays:
-        if a.shape[0] != n:
-            raise ValueError(f"row counts differ: {a.shape[0]} vs {n}")
-    f = _jitted(fn, tuple(sorted(static.items())))
-    if n == 0:
-        out = f(*[np.zeros((1,) + a.shape[1:], a.dtype) for a in arrays])
-        return jax.tree_util.tree_map(lambda x: np.asarray(x)[:0], out)
-    size = int(chunk)  # always the same shape: one compile, whatever the clip length
-    pieces = []
-    for start in range(0, n, size):
-        part = [a[start:start + size] for a in arrays]
-        m = part[0].shape[0]
-        if m < size:
-            part = [np.concatenate([p, np.repeat(p[-1:], size - m, axis=0)], axis=0) for p in part]
-        out = f(*part)
-        pieces.append(jax.tree_util.tree_map(lambda x, m=m: np.asarray(x)[:m], out))
-    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs, axis=0), *pieces)
+from jsoft.chunks import framewise
 
 
 def _rows(fn, x, tail_in: int, tail_out: tuple[int, ...], **static):

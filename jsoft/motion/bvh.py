@@ -29,7 +29,7 @@ import numpy as np
 
 from jsoft.errors import InputError, describe
 from jsoft.files import read_bytes
-from jsoft.motion._batch import framewise
+from jsoft.chunks import framewise
 
 # One CMU ASF length unit in metres: (1 / 0.45) inch (CMU mocap FAQ).
 CMU_UNIT = (1.0 / 0.45) * 2.54 / 100.0  # 0.056444...

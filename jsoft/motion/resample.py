@@ -18,7 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from jsoft.motion._batch import aa_to_quat, framewise, quat_to_aa
+from jsoft.chunks import framewise
+from jsoft.motion._batch import aa_to_quat, quat_to_aa
 
 PIPELINE_FPS = 60.0
 

@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jsoft.checkpoint import write_bytes
+from jsoft.files import write_bytes
 from jsoft.errors import InputError
 
 MAX_TARGETS = 255  # morph targets per glTF mesh: WebGL 2 guarantees 256 texture-array layers

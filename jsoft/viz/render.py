@@ -16,7 +16,7 @@ import os
 
 import numpy as np
 
-from jsoft.checkpoint import write_bytes
+from jsoft.files import write_bytes
 
 # Camera yaw in degrees about +Y; 0 looks at the front (+Z) of a body, 90 at its left side (+X).
 VIEWS = {"front": 0.0, "left": 90.0, "back": 180.0, "right": -90.0, "side": -90.0}
