@@ -7,17 +7,18 @@ import numpy as np
 import pytest
 
 import jsoft.body as jb
+from jsoft.body import hostmath
 from jsoft.body.toy import toy_body
 from jsoft.errors import InputError, NumericalError
 from jsoft.sim import Chunk, Job, SimConfig, Simulator
-from jsoft.sim import regions as R
+from jsoft.sim import tissue as TI
 from jsoft.sim import validate as VA
 from jsoft.sim.simulator import _run_chunk, lead_in
 
 BODY = toy_body()
 V, K, B = BODY.num_vertices, BODY.num_joints, BODY.num_betas
 ZERO = np.zeros(B, np.float32)
-NORMALS = R.rest_normals(BODY.template, BODY.faces)
+NORMALS = hostmath.vertex_normals(BODY.template, BODY.faces)
 FRONT = np.where(NORMALS[:, 2] > 0.97)[0]  # vertices facing +z
 DEFAULT = SimConfig()
 
@@ -74,7 +75,7 @@ def test_galilean_invariance(sim):
 
 def test_round_trip_exact_and_finite(sim):
     theta, trans = bounce(140)
-    params = R.tissue(BODY)[0]
+    params = TI.tissue(BODY)[0]
     (verts, offs), = run_all(sim, [Job("bounce", ZERO, theta, trans, params)])
     assert verts.shape == (140, V, 3) and np.isfinite(verts).all() and np.isfinite(offs).all()
     posed = np.asarray(jb.skin(BODY, ZERO, theta, trans, offs))
@@ -88,15 +89,15 @@ def test_one_compile_for_all_shapes_and_lengths(sim):
     run_all(sim, [Job("a", ZERO, theta, trans)])
     n = _run_chunk._cache_size()
     beta = np.array([1.0, -2.0, 0.5, 0.3], np.float32)
-    params = R.tissue(BODY, beta, phi=2.0)[0]
+    params = TI.tissue(BODY, beta, phi=2.0)[0]
     run_all(sim, [Job("b", beta, theta[:71], trans[:71], params), Job("c", ZERO, theta, trans)])
     assert _run_chunk._cache_size() == n
 
 
 def test_free_decay_per_region_and_nonlinearity(decay_sim):
-    regions = list(R.REGIONS.items())
-    jobs = [Job(name, ZERO, *step(150, 40, (0, 0, 0.1)), R.uniform_tissue(V, d.f0, d.zeta, d.h0)) for name, d in regions]
-    base = R.uniform_tissue(V, 5.0, 0.15, 0.03)
+    regions = list(TI.REGIONS.items())
+    jobs = [Job(name, ZERO, *step(150, 40, (0, 0, 0.1)), TI.uniform_tissue(V, d.f0, d.zeta, d.h0)) for name, d in regions]
+    base = TI.uniform_tissue(V, 5.0, 0.15, 0.03)
     jobs += [Job("small", ZERO, *step(150, 40, (0, 0, -0.1)), base), Job("push", ZERO, *step(150, 40, (0, 0, 1.2)), base),
              Job("pull", ZERO, *step(150, 40, (0, 0, -1.2)), base)]
     res = run_all(decay_sim, jobs)
@@ -136,7 +137,7 @@ def test_substep_convergence(sim):
 
 def test_fat_monotonic(sim):
     theta, trans = bounce(150, amp=1.3)
-    jobs = [Job(f"phi{p}", ZERO, theta, trans, R.tissue(BODY, phi=p)[0]) for p in (-2.0, 0.0, 2.0)]
+    jobs = [Job(f"phi{p}", ZERO, theta, trans, TI.tissue(BODY, phi=p)[0]) for p in (-2.0, 0.0, 2.0)]
     res = run_all(sim, jobs)
     mean = [np.linalg.norm(o, axis=-1).mean() for _, o in res]
     speed = [np.linalg.norm(np.diff(o, axis=0), axis=-1).mean() for _, o in res]
@@ -145,7 +146,7 @@ def test_fat_monotonic(sim):
 
 
 def test_blow_up_is_caught_and_named():
-    stiff = R.uniform_tissue(V, 20.0, 0.01, 0.03)
+    stiff = TI.uniform_tissue(V, 20.0, 0.01, 0.03)
     cfg = DEFAULT.replace(substeps=1, hardening=False, strain_limit=False, contact=False, max_speed=5.0)
     bad = Simulator(BODY, cfg, batch=1)
     job = Job("walk_07_01", ZERO, *bounce(200), stiff)

@@ -1,12 +1,15 @@
-"""Region painting from any rig, fatness and breast scores, per-vertex tissue parameters."""
+"""Region painting from any rig, fatness and breast scores (jsoft.body.regions), per-vertex tissue parameters
+(jsoft.sim.tissue)."""
 import numpy as np
 import pytest
 
 import jsoft.body as jb
+from jsoft.body import hostmath
+from jsoft.body import regions as R
 from jsoft.body.io import SMPL_JOINT_NAMES
 from jsoft.body.toy import toy_body
 from jsoft.errors import InputError
-from jsoft.sim import regions as R
+from jsoft.sim import tissue as TI
 
 
 @pytest.fixture(scope="module")
@@ -16,6 +19,7 @@ def default():
 
 
 def test_known_rigs_map_and_unknown_rig_is_named():
+    assert tuple(TI.REGIONS) == R.SOFT_REGIONS  # the design table has a row for every painted soft region
     assert R.joint_parts(SMPL_JOINT_NAMES)[SMPL_JOINT_NAMES.index("left_hip")] == "thigh"
     cmu = ("Hips", "LHipJoint", "LeftUpLeg", "LeftLeg", "LeftFoot", "LeftToeBase", "LowerBack", "Spine", "Spine1",
            "Neck", "Neck1", "Head", "LeftShoulder", "LeftArm", "LeftForeArm", "LeftHand", "LeftFingerBase",
@@ -30,7 +34,7 @@ def test_known_rigs_map_and_unknown_rig_is_named():
 def test_default_body_regions_sit_where_anatomy_says(default):
     body, reg = default
     v = np.asarray(body.template)
-    n = R.rest_normals(v, body.faces)
+    n = hostmath.vertex_normals(v, body.faces)
     assert np.allclose(reg.weights.sum(1), 1.0, atol=1e-5)
     mid = {name: v[reg.mask(name)].mean(0) for name in reg.names if reg.mask(name).any()}
     facing = {name: n[reg.mask(name)].mean(0) for name in mid}
@@ -57,8 +61,8 @@ def test_fatness_and_tissue_scale_with_shape(default):
     betas[:, 1] = [-2.5, 0.0, 2.5]  # negative beta[1] = heavier
     phi = R.fatness(body, betas, stats)
     assert phi[0] > 1.5 and abs(phi[1]) < 0.5 and phi[2] < -1.5
-    heavy, _ = R.tissue(body, betas[0], reg, stats=stats)
-    thin, _ = R.tissue(body, betas[2], reg, stats=stats)
+    heavy, _ = TI.tissue(body, betas[0], reg, stats=stats)
+    thin, _ = TI.tissue(body, betas[2], reg, stats=stats)
     belly = reg.mask("belly") & (heavy.soft > 0) & (thin.soft > 0)
     assert np.median(heavy.thickness[belly]) > 2.5 * np.median(thin.thickness[belly])  # thicker ...
     assert np.median(heavy.freq[belly]) < 0.5 * np.median(thin.freq[belly])  # ... and slower
@@ -76,8 +80,8 @@ def test_breast_score_separates_flat_and_female_chests(default):
     d /= np.linalg.norm(d)
     flat, female = R.breast_prominence(body, -2 * d, reg), R.breast_prominence(body, 1.2 * d, reg)
     assert R.breast_score(flat) < 0.2 and R.breast_score(female) > 0.8
-    p_f, info = R.tissue(body, 1.2 * d, reg)
-    p_m, _ = R.tissue(body, -2 * d, reg)
+    p_f, info = TI.tissue(body, 1.2 * d, reg)
+    p_m, _ = TI.tissue(body, -2 * d, reg)
     sel = reg.mask("breasts") & (p_f.soft > 0) & (p_m.soft > 0)
     assert info.breast > 0.8 and np.median(p_f.freq[sel]) < np.median(p_m.freq[sel])
 
@@ -85,6 +89,6 @@ def test_breast_score_separates_flat_and_female_chests(default):
 def test_toy_body_is_painted_too():
     body = toy_body()
     reg = R.paint(body)
-    params, info = R.tissue(body, None, reg)
+    params, info = TI.tissue(body, None, reg)
     assert params.soft.sum() > 20 and reg.mask("thighs").any() and reg.mask("stiff").any()
     assert info.breast == 0.0 or 0.0 <= info.breast <= 1.0

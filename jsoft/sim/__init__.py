@@ -1,19 +1,11 @@
-"""Soft-tissue simulation: per-vertex region parameters, the tethered-membrane simulator, validation.
+"""Soft-tissue simulation: per-vertex tissue parameters, the tethered-membrane simulator, signal metrics.
 
-    from jsoft.sim import Simulator, SimConfig, Job, simulate, paint, tissue, benchmark
+    from jsoft.sim import Simulator, SimConfig, Job, simulate, benchmark
+    from jsoft.sim.tissue import tissue        # per-vertex parameters of a shape
+
+The regions the tissue parameters are painted on belong to the body: `jsoft.body.regions`.
 """
 from jsoft.sim.benchmark import benchmark, synthetic_motion
-from jsoft.sim.regions import (
-    REGION_NAMES,
-    REGIONS,
-    Regions,
-    TissueParams,
-    fatness,
-    paint,
-    population_stats,
-    tissue,
-    uniform_tissue,
-)
 from jsoft.sim.simulator import (
     Chunk,
     Done,
@@ -24,25 +16,20 @@ from jsoft.sim.simulator import (
     choose_substeps,
     simulate,
 )
+from jsoft.sim.tissue import REGIONS, TissueParams, uniform_tissue
 
 __all__ = [
     "REGIONS",
-    "REGION_NAMES",
     "Chunk",
     "Done",
     "Job",
-    "Regions",
     "SimConfig",
     "SimResult",
     "Simulator",
     "TissueParams",
     "benchmark",
     "choose_substeps",
-    "fatness",
-    "paint",
-    "population_stats",
     "simulate",
     "synthetic_motion",
-    "tissue",
     "uniform_tissue",
 ]

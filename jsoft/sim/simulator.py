@@ -40,11 +40,13 @@ import numpy as np
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from jsoft.body import hostmath
 from jsoft.body.geometry import neighbours
 from jsoft.body.lbs import has_pose_correctives
 from jsoft.distributed import AXIS, is_sharded
 from jsoft.errors import InputError, NumericalError
-from jsoft.sim import regions as R
+from jsoft.body.regions import Regions, paint, population_stats
+from jsoft.sim.tissue import TissueParams, tissue
 
 GRAVITY = np.array([0.0, -9.81, 0.0])  # m/s^2, Y up
 
@@ -171,10 +173,10 @@ def mesh_arrays(body) -> Mesh:
                 jnp.asarray(inv_e2, jnp.float32), jnp.asarray(edge_len, jnp.float32), jnp.asarray(pd))
 
 
-def shape_arrays(body, beta, params: R.TissueParams, mesh: Mesh, config: SimConfig) -> Shape:
+def shape_arrays(body, beta, params: TissueParams, mesh: Mesh, config: SimConfig) -> Shape:
     """Per-shape arrays from tissue parameters (NumPy float32, ready to stack)."""
-    rest = R.shaped_np(body, beta)
-    normals = R.rest_normals(rest, body.faces)
+    rest = hostmath.shaped(body, beta)
+    normals = hostmath.vertex_normals(rest, body.faces)
     f = np.asarray(params.freq, np.float64)
     h = np.asarray(params.thickness, np.float64)
     soft = np.asarray(params.soft, np.float64) * (h > 0)
@@ -240,42 +242,6 @@ def lowpass_zero_phase(x: np.ndarray, fps: float, band: tuple, pad: int = 32) ->
     return y[p - 2: p + t + 2]
 
 
-def rodrigues_np(aa) -> np.ndarray:
-    """Axis-angle (..., 3) -> rotation matrices (..., 3, 3), float64 NumPy (series near 0)."""
-    aa = np.asarray(aa, np.float64)
-    t2 = np.sum(aa * aa, -1)[..., None, None]
-    small = t2 < 1e-8
-    t = np.sqrt(np.where(small, 1.0, t2))
-    a = np.where(small, 1.0 - t2 / 6.0, np.sin(t) / t)
-    b = np.where(small, 0.5 - t2 / 24.0, (1.0 - np.cos(t)) / np.where(small, 1.0, t2))
-    x, y, z = aa[..., 0], aa[..., 1], aa[..., 2]
-    o = np.zeros_like(x)
-    k = np.stack([np.stack([o, -z, y], -1), np.stack([z, o, -x], -1), np.stack([-y, x, o], -1)], -2)
-    return np.eye(3) + a * k + b * (k @ k)
-
-
-def joint_affines(body, beta, theta, trans) -> tuple[np.ndarray, np.ndarray]:
-    """Per-joint skinning transforms x = G v + t of every frame, float64 NumPy (no compile per length).
-
-    theta (T, K, 3), trans (T, 3) -> G (T, K, 3, 3), t (T, K, 3); the same maths as
-    jsoft.body.lbs.joint_transforms (local rotations in world-aligned joint frames, root pivot J_0).
-    """
-    rest_j = R.joints_np(body, beta)
-    rot = rodrigues_np(theta)
-    T, K = rot.shape[:2]
-    g = np.zeros((T, K, 3, 3))
-    p = np.zeros((T, K, 3))
-    for j, par in enumerate(body.parents):  # parents come first, so one pass suffices
-        if par < 0:
-            g[:, j] = rot[:, j]
-            p[:, j] = rest_j[j]
-        else:
-            g[:, j] = g[:, par] @ rot[:, j]
-            p[:, j] = p[:, par] + g[:, par] @ (rest_j[j] - rest_j[par])
-    t = p - np.einsum("tkij,kj->tki", g, rest_j) + np.asarray(trans, np.float64)[:, None, :]
-    return g, t
-
-
 def lead_in_affines(g, t, frames: int) -> tuple[np.ndarray, np.ndarray]:
     """Prepend the point reflection of a motion about its first frame, joint by joint.
 
@@ -312,7 +278,7 @@ def lead_in(theta, trans, frames: int):
     T = len(theta)
     k = np.arange(frames, 0, -1)
     k = (T - 1) - np.abs((k % (2 * (T - 1))) - (T - 1)) if T > 1 else np.zeros_like(k)
-    r = rodrigues_np(theta)
+    r = hostmath.rodrigues(theta)
     pre = np.einsum("kij,nkjl,klm->nkim", r[0], np.swapaxes(r[k], -1, -2), r[0])
     return (np.concatenate([np.asarray(matrix_to_aa(pre), np.float32), theta]),
             np.concatenate([(2 * trans[0] - trans[k]).astype(np.float32), trans]))
@@ -342,14 +308,14 @@ def motion_inputs(body, beta, theta, trans, config: SimConfig, burn_in: int = 0)
     if theta.ndim != 3 or theta.shape[1:] != (body.num_joints, 3) or trans.shape != (len(theta), 3):
         raise InputError(None, f"motion of shape theta {theta.shape}, trans {trans.shape}",
                          f"theta (T, {body.num_joints}, 3) and trans (T, 3)")
-    g, b = lead_in_affines(*joint_affines(body, beta, theta, trans), burn_in)
+    g, b = lead_in_affines(*hostmath.joint_affines(body, beta, theta, trans), burn_in)
     T, K = g.shape[:2]
     flat = np.concatenate([g.reshape(T, -1), b.reshape(T, -1)], 1)
     s = lowpass_zero_phase(flat, config.fps, config.smooth_hz)  # frames -2 .. T+1
     acc = (s[2:-1] - 2 * s[1:-2] + s[:-3]) * config.fps ** 2  # frames -1 .. T-1
     ga, ta = acc[:, :9 * K].reshape(-1, K, 3, 3), acc[:, 9 * K:].reshape(-1, K, 3)
     if has_pose_correctives(body):
-        rot = rodrigues_np(theta)
+        rot = hostmath.rodrigues(theta)
         pose = (rot[:, 1:] - np.eye(3)).reshape(len(theta), -1)
         pose = np.concatenate([np.repeat(pose[:1], burn_in, 0), pose])  # correctives of the first pose
     else:
@@ -568,7 +534,7 @@ class Job(NamedTuple):
     beta: np.ndarray
     theta: np.ndarray
     trans: np.ndarray
-    params: R.TissueParams | None = None
+    params: TissueParams | None = None
 
 
 class Chunk(NamedTuple):
@@ -603,7 +569,7 @@ class Simulator:
     padding copies, as a short last batch already is). The numbers are those of one device.
     """
 
-    def __init__(self, body, config: SimConfig = SimConfig(), batch: int = 8, regions: R.Regions | None = None,
+    def __init__(self, body, config: SimConfig = SimConfig(), batch: int = 8, regions: Regions | None = None,
                  devices=None):
         self.body = body
         self.config = config
@@ -616,18 +582,18 @@ class Simulator:
         self._stats = None
 
     @property
-    def regions(self) -> R.Regions:
+    def regions(self) -> Regions:
         if self._regions is None:
-            self._regions = R.paint(self.body)
+            self._regions = paint(self.body)
         return self._regions
 
-    def tissue(self, beta) -> R.TissueParams:
+    def tissue(self, beta) -> TissueParams:
         """Default per-vertex parameters of shape beta (painted regions, measured fatness)."""
         if self._stats is None:
-            self._stats = R.population_stats(self.body)
-        return R.tissue(self.body, beta, self.regions, stats=self._stats)[0]
+            self._stats = population_stats(self.body)
+        return tissue(self.body, beta, self.regions, stats=self._stats)[0]
 
-    def shape(self, beta, params: R.TissueParams | None = None) -> Shape:
+    def shape(self, beta, params: TissueParams | None = None) -> Shape:
         params = self.tissue(beta) if params is None else params
         return shape_arrays(self.body, beta, params, self.mesh, self.config)
 
@@ -698,7 +664,7 @@ class Simulator:
                 j = int(np.argmax(bad >= 0))
                 vid = int(np.asarray(state.bad_vertex)[j])
                 name = items[j][1].name
-                region = R.region_of_vertex(self.regions, vid)
+                region = self.regions.name_of(vid)
                 frame = int(bad[j]) - burn
                 when = f"frame {frame}" + (" (in the burn-in before frame 0)" if frame < 0 else "")
                 raise NumericalError(f"simulation blew up in sequence {name} at {when} "
@@ -756,8 +722,8 @@ class SimResult(NamedTuple):
     stats: dict
 
 
-def simulate(body, beta, theta, trans, params: R.TissueParams | None = None, config: SimConfig = SimConfig(),
-             name: str = "sequence", regions: R.Regions | None = None) -> SimResult:
+def simulate(body, beta, theta, trans, params: TissueParams | None = None, config: SimConfig = SimConfig(),
+             name: str = "sequence", regions: Regions | None = None) -> SimResult:
     """Simulate one sequence: beta (B,), theta (T, K, 3), trans (T, 3) at config.fps -> SimResult."""
     sim = Simulator(body, config, batch=1, regions=regions)
     return sim.simulate_one(Job(name, np.asarray(beta, np.float32), theta, trans, params))

@@ -257,7 +257,7 @@ def free_decay_by_region(sim, beta=None, params=None, speed: float = 0.1, frames
     "design_zeta", "freq_rel_err", "zeta_abs_err", "vertices"}}.
     """
     from jsoft.body.lbs import skin
-    from jsoft.sim import regions as R
+    from jsoft.body import regions as R
     from jsoft.sim.simulator import Chunk, Job, Simulator
 
     body = sim.body
@@ -274,9 +274,10 @@ def free_decay_by_region(sim, beta=None, params=None, speed: float = 0.1, frames
     for ev in runner.stream(jobs):
         if isinstance(ev, Chunk):
             out[ev.job].append(ev.vertices)
+    from jsoft.body import hostmath
     from jsoft.body.lbs import shaped
 
-    normals = R.rest_normals(np.asarray(shaped(body, beta)), body.faces)
+    normals = hostmath.vertex_normals(np.asarray(shaped(body, beta)), body.faces)
     res = {}
     regions = sim.regions
     for name in regions.names:
@@ -362,7 +363,7 @@ def validate_dataset(run_dir, body, splits: dict, config=None, out_dir=None, plo
     from jsoft.body.lbs import skin
     from jsoft.data.dyna import DynaFile
     from jsoft.data.store import read_truth
-    from jsoft.sim import regions as R
+    from jsoft.body import regions as R
     from jsoft.sim.simulator import SimConfig, Simulator
 
     run_dir = Path(run_dir)
@@ -545,7 +546,7 @@ def _simulate_all(sim_or_body, jobs, config=None, regions=None, batch: int = 8) 
 
 def beta_for_fatness(body, phi_target: float, stats=None, axis: int = 1, span: float = 5.0) -> np.ndarray:
     """A beta (zeros except beta[axis]) whose fatness phi is phi_target (linear interpolation on a grid)."""
-    from jsoft.sim import regions as R
+    from jsoft.body import regions as R
 
     grid = np.linspace(-span, span, 41).astype(np.float32)
     betas = np.zeros((len(grid), body.num_betas), np.float32)
@@ -604,7 +605,7 @@ def stop_decay(sim, theta, trans, stop: int | None = None, hold: int = 90, beta=
     The motion plays until frame `stop` (default: its middle) and then holds that pose and position for
     `hold` frames; the decay is read from 6 frames after the stop on (the smoothed deceleration is over).
     """
-    from jsoft.sim import regions as R
+    from jsoft.body import regions as R
     from jsoft.sim.simulator import Job
 
     body = sim.body

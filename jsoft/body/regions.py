@@ -1,10 +1,7 @@
-"""Per-vertex soft-tissue parameters painted on ANY body from its rig, rest normals and positions.
+"""Anatomical regions painted on ANY body from its rig, rest normals and positions, and shape scores.
 
-The simulator needs, per vertex, a natural frequency f (Hz), a damping ratio zeta and a tissue
-thickness h (m); h sets the hardening onset d = 0.5 h, the inner-body contact depth c = 0.4 h and the
-strain limit u_max = 1.5 h (`jsoft.sim.simulator`). They come from anatomical regions (breasts, lower
-belly, flanks, buttocks, thighs, posterior upper arms, chest / upper back, cheeks, calves; everything
-else is stiff and kinematic) painted in three steps:
+Regions: breasts, lower belly, flanks, buttocks, thighs, posterior upper arms, chest / upper back,
+cheeks, calves; everything else is stiff. They are painted in three steps:
 
 1. every joint of the rig is mapped to a canonical body part (pelvis, spine, chest, thigh, shin, upper
    arm, ...) by its name; the CMU / MakeHuman cmu_mb rig of the default body, SMPL's 24 joints and the
@@ -12,15 +9,13 @@ else is stiff and kinematic) painted in three steps:
 2. each vertex of the mean-shape rest mesh gets the part its skinning weights favour, a position along
    that part's bone or up the torso (relative to the rig's own joints, so any stature or proportion
    works) and its rest normal; ordered rules then label it with one region;
-3. the one-hot labels are diffused over the mesh (a few neighbour-averaging passes) so that parameters
-   blend smoothly across region borders instead of jumping from one vertex to the next.
+3. the one-hot labels are diffused over the mesh (a few neighbour-averaging passes) so that whatever is
+   attached to the regions (the simulator's tissue parameters, `jsoft.sim.tissue`; the fit's solve
+   weights) blends smoothly across region borders instead of jumping from one vertex to the next.
 
 Per shape, a fatness score phi (volume / stature^2 of the shaped body, standardised against the body's
-own population of N(0, I) betas) scales thickness and frequency: h = h0 clip(1 + k phi, 0.3, 2) with
-k = 0.35 for fat-bearing regions and 0.15 for muscle, f = f0 h0 / h clipped to 1.5-20 Hz. The breast
-region blends between female-breast and male-chest parameters by a breast-prominence score measured on
-the shaped body (no sex label needed). Units: metres, seconds, Hz; the body is Y up, +Z forward, its
-left at +X.
+own population of N(0, I) betas) and a breast-prominence score measured on the shaped body (no sex
+label needed) describe the body. Units: metres; the body is Y up, +Z forward, its left at +X.
 """
 from __future__ import annotations
 
@@ -29,36 +24,14 @@ from typing import NamedTuple
 
 import numpy as np
 
+from jsoft.body import hostmath
 from jsoft.body.geometry import neighbours
 from jsoft.errors import InputError
 
-# ---------------------------------------------------------------------------------------------------
-# The design table (mean body): simulator.md, "Region parameters". f0 Hz, zeta, h0 m, fat coefficient.
-
-
-class RegionDesign(NamedTuple):
-    f0: float  # natural frequency of the tether, Hz
-    zeta: float  # damping ratio
-    h0: float  # tissue thickness at phi = 0, metres
-    fat: float  # thickness gain per unit phi: 0.35 fat-bearing, 0.15 muscle
-
-
-REGIONS: dict[str, RegionDesign] = {
-    "breasts": RegionDesign(2.8, 0.12, 0.048, 0.35),  # female design; blended to "chest" by prominence
-    "belly": RegionDesign(5.0, 0.15, 0.030, 0.35),  # frequencies in the upper half of the note's ranges:
-    "flanks": RegionDesign(5.5, 0.15, 0.025, 0.35),  # mid-range values made walking peaks (p99) of average
-    "buttocks": RegionDesign(5.5, 0.17, 0.035, 0.35),  # bodies 11-15 mm, above the 2-10 mm target
-    "thighs": RegionDesign(8.0, 0.21, 0.025, 0.35),
-    "upper_arms": RegionDesign(6.0, 0.17, 0.0175, 0.35),
-    "chest": RegionDesign(7.5, 0.22, 0.015, 0.15),  # male chest (front); also the muscle variant of breasts
-    "upper_back": RegionDesign(7.5, 0.22, 0.015, 0.15),
-    "cheeks": RegionDesign(8.5, 0.25, 0.010, 0.35),
-    "calves": RegionDesign(10.0, 0.25, 0.0125, 0.15),
-}
+SOFT_REGIONS = ("breasts", "belly", "flanks", "buttocks", "thighs", "upper_arms", "chest", "upper_back", "cheeks",
+                "calves")
 STIFF = "stiff"
-REGION_NAMES: tuple[str, ...] = tuple(REGIONS) + (STIFF,)
-FREQ_RANGE_HZ = (1.5, 20.0)
-THICKNESS_FACTOR_RANGE = (0.3, 2.0)
+REGION_NAMES: tuple[str, ...] = SOFT_REGIONS + (STIFF,)
 
 # ---------------------------------------------------------------------------------------------------
 # Rigs: joint name -> canonical part. Sides come from the vertex's x coordinate, so names need none.
@@ -91,7 +64,7 @@ RIGS = {"cmu": _CMU, "smpl": _SMPL, "toy": _TOY}
 _FINGER_WORDS = ("index", "middle", "pinky", "ring", "thumb")
 
 
-def joint_parts(joint_names, parents=None) -> tuple[str, ...]:
+def joint_parts(joint_names) -> tuple[str, ...]:
     """Canonical part of each joint (K,) for a known rig; raises InputError for an unknown one.
 
     A rig is known when every joint name is in one of the tables (CMU / MakeHuman cmu_mb, SMPL / SMPL-H /
@@ -109,23 +82,6 @@ def joint_parts(joint_names, parents=None) -> tuple[str, ...]:
                          "CMU joint names (Hips, LeftUpLeg, Spine1, ...), SMPL's 24 (pelvis, left_hip, ...) or the toy body's")
     table = RIGS[best]
     return tuple(table.get(n, "hand") for n in names)
-
-
-# ---------------------------------------------------------------------------------------------------
-# Host-side shape helpers (NumPy: painting and shape scores run once per shape, and eager JAX would
-# compile every small op for every new batch size)
-
-
-def shaped_np(body, beta) -> np.ndarray:
-    """T + Bs(beta) as float64 NumPy: beta (B,) -> (V, 3), or (N, B) -> (N, V, 3)."""
-    beta = np.asarray(beta, np.float64)
-    return np.asarray(body.template, np.float64) + np.einsum("vcb,...b->...vc", np.asarray(body.shapedirs, np.float64), beta)
-
-
-def joints_np(body, beta) -> np.ndarray:
-    """Rest joints J(beta) (K, 3) float64."""
-    return np.asarray(body.j_template, np.float64) + np.einsum("kcb,b->kc", np.asarray(body.j_shapedirs, np.float64),
-                                                               np.asarray(beta, np.float64))
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -152,6 +108,10 @@ class Regions:
         """(V,) bool: the vertices labelled `name`."""
         return self.label == self.index(name)
 
+    def name_of(self, vertex: int) -> str:
+        """The hard region name of one vertex (for messages)."""
+        return self.names[int(self.label[vertex])]
+
 
 class _Landmarks(NamedTuple):
     hip: np.ndarray  # (3,) mean of the two hip joints (thigh roots)
@@ -169,10 +129,6 @@ def _part_weights(body, parts) -> np.ndarray:
     for j, p in enumerate(parts):
         onehot[j, PARTS.index(p)] = 1.0
     return w @ onehot
-
-
-def _children(parents, j):
-    return [k for k, p in enumerate(parents) if p == j]
 
 
 def _landmarks(body, verts, joints, parts, pw) -> _Landmarks:
@@ -241,28 +197,17 @@ def _diffuse(onehot, idx, mask, passes: int):
     return (w / w.sum(1, keepdims=True)).astype(np.float32)
 
 
-def rest_normals(vertices, faces) -> np.ndarray:
-    """Area-weighted unit vertex normals (V, 3) of one rest mesh (NumPy, host side)."""
-    v = np.asarray(vertices, np.float64)
-    f = np.asarray(faces)
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, f[:, k], fn)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-
-
 def paint(body, beta=None, passes: int = 6) -> Regions:
     """Label every vertex with a region and blend the labels (see the module docstring).
 
     body: any `Body` with a known rig; beta (B,) the shape to paint on (default: the mean shape, so all
     shapes of one body share one painting); passes: neighbour-averaging passes of the blend.
     """
-    parts = joint_parts(body.joint_names, body.parents)
+    parts = joint_parts(body.joint_names)
     beta = np.zeros(body.num_betas) if beta is None else np.asarray(beta, np.float64)
-    verts = shaped_np(body, beta)
-    joints = joints_np(body, beta)
-    normals = rest_normals(verts, body.faces)
+    verts = hostmath.shaped(body, beta)
+    joints = hostmath.joints(body, beta)
+    normals = hostmath.vertex_normals(verts, body.faces)
     pw = _part_weights(body, parts)
     lm = _landmarks(body, verts, joints, parts, pw)
     dom = np.array(PARTS)[np.argmax(pw, axis=1)]
@@ -328,12 +273,8 @@ class PopulationStats(NamedTuple):
 
 
 def fat_proxy(body, beta) -> np.ndarray:
-    """Volume / stature^2 (..., ) of the shaped rest body, in kg/m^2 at a density of 1 kg/L (a BMI-like number)."""
-    v = shaped_np(body, beta)
-    f = np.asarray(body.faces)
-    vol = np.einsum("...fi,...fi->...f", v[..., f[:, 0], :], np.cross(v[..., f[:, 1], :], v[..., f[:, 2], :])).sum(-1) / 6.0
-    height = v[..., 1].max(-1) - v[..., 1].min(-1)
-    return 1000.0 * vol / height ** 2
+    """Volume / stature^2 (..., ) of the shaped rest body of beta (B,) or (N, B) (`hostmath.fat_proxy`)."""
+    return hostmath.fat_proxy(hostmath.shaped(body, beta), body.faces)
 
 
 def population_stats(body, samples: int = 256, seed: int = 0) -> PopulationStats:
@@ -365,7 +306,7 @@ def breast_prominence(body, beta, regions: Regions | None = None) -> np.ndarray:
     2-4 cm for a female body of the default shape space.
     """
     regions = paint(body) if regions is None else regions
-    v = shaped_np(body, beta)
+    v = hostmath.shaped(body, beta)
     sel = regions.mask("breasts")
     if not sel.any():
         return np.zeros(v.shape[:-2])
@@ -381,94 +322,3 @@ def breast_prominence(body, beta, regions: Regions | None = None) -> np.ndarray:
 def breast_score(prominence, full: float = 0.025) -> np.ndarray:
     """Blend weight (..., ) in [0, 1] of the female-breast design: 0 at a flat chest, 1 from `full` metres on."""
     return np.clip(np.asarray(prominence) / full, 0.0, 1.0)
-
-
-# ---------------------------------------------------------------------------------------------------
-# Per-vertex parameters of one shape
-
-
-class TissueParams(NamedTuple):
-    """Per-vertex soft-tissue parameters of one shaped body, all (V,) float32 NumPy arrays.
-
-    freq: natural frequency of the tether, Hz; zeta: damping ratio; thickness: tissue thickness h, m
-    (0 on kinematic vertices); soft: 1 where the vertex is simulated, 0 where it is kinematic (Delta = 0).
-    """
-
-    freq: np.ndarray
-    zeta: np.ndarray
-    thickness: np.ndarray
-    soft: np.ndarray
-
-
-class ShapeInfo(NamedTuple):
-    phi: float  # standardised fatness
-    fat_proxy: float  # volume / stature^2
-    breast: float  # breast-design blend weight in [0, 1]
-    prominence: float  # metres
-
-
-def tissue(body, beta=None, regions: Regions | None = None, *, stats: PopulationStats | None = None,
-           phi: float | None = None, breast: float | None = None, soft_threshold: float = 0.2,
-           full_weight: float = 0.75, min_thickness: float = 0.002,
-           fat_scaling: bool = True) -> tuple[TissueParams, ShapeInfo]:
-    """Per-vertex parameters of shape beta, with the shape scores they came from.
-
-    phi / breast override the measured fatness and breast blend (ablations, tests); soft_threshold: a
-    vertex whose blended soft weight is below it is kinematic (exactly Delta = 0), which keeps the stiff
-    regions still; from full_weight on a vertex has its region's full thickness (between the two it thins
-    and stiffens); tissue thinner than min_thickness (m) is kinematic too; fat_scaling=False uses the
-    mean-body table for every shape.
-    """
-    regions = paint(body) if regions is None else regions
-    beta = np.zeros(body.num_betas) if beta is None else np.asarray(beta, np.float64)
-    proxy = float(fat_proxy(body, beta))
-    stats = population_stats(body) if stats is None else stats
-    phi_v = (proxy - stats.mean) / stats.std if phi is None else float(phi)
-    prom = float(breast_prominence(body, beta, regions))
-    b = float(breast_score(prom)) if breast is None else float(breast)
-
-    names = [n for n in regions.names if n != STIFF]
-    design = {n: REGIONS[n] for n in names}
-    fb, fc = REGIONS["breasts"], REGIONS["chest"]
-    design["breasts"] = RegionDesign(  # frequency and thickness blended geometrically, the rest linearly
-        float(np.exp(b * np.log(fb.f0) + (1 - b) * np.log(fc.f0))), b * fb.zeta + (1 - b) * fc.zeta,
-        float(np.exp(b * np.log(fb.h0) + (1 - b) * np.log(fc.h0))), b * fb.fat + (1 - b) * fc.fat)
-    cols = [regions.index(n) for n in names]
-    w = regions.weights[:, cols].astype(np.float64)  # (V, R-1) soft-region weights
-    soft_w = w.sum(1)
-    wn = w / np.maximum(soft_w, 1e-12)[:, None]
-    f0 = np.array([design[n].f0 for n in names])
-    z0 = np.array([design[n].zeta for n in names])
-    h0 = np.array([design[n].h0 for n in names])
-    k0 = np.array([design[n].fat for n in names])
-    log_f = wn @ np.log(f0)
-    zeta = wn @ z0
-    h_design = np.exp(wn @ np.log(h0))
-    k = wn @ k0
-    factor = np.clip(1.0 + k * phi_v, *THICKNESS_FACTOR_RANGE) if fat_scaling else np.ones_like(k)
-    # In the blend band at a region's border (soft weight below `full_weight`) the tissue thins out
-    # towards the stiff side, and, as a shear layer (f ~ c_s / 4h), stiffens in proportion: amplitudes
-    # then fall like h^2 while the strain limit falls like h, so the border neither binds the limit nor
-    # shakes the stiff skin next to it. The interior keeps the table's frequency and damping.
-    ramp = np.clip((soft_w - soft_threshold) / (full_weight - soft_threshold), 0.0, 1.0)
-    thickness = h_design * factor * ramp
-    # Tissue thinner than min_thickness is kinematic: its strain limit (1.5 h) would be smaller than the
-    # motion the 20 Hz frequency cap still allows (about 1 mm at 1.5 g) and would bind all the time.
-    soft = (soft_w >= soft_threshold) & (thickness >= min_thickness)
-    thickness = np.where(soft, thickness, 0.0)
-    freq = np.clip(np.exp(log_f) / (factor * np.maximum(ramp, 1e-3)), *FREQ_RANGE_HZ)
-    params = TissueParams(freq.astype(np.float32), zeta.astype(np.float32), thickness.astype(np.float32),
-                          soft.astype(np.float32))
-    return params, ShapeInfo(float(phi_v), proxy, b, prom)
-
-
-def uniform_tissue(num_vertices: int, freq: float, zeta: float, thickness: float, soft=None) -> TissueParams:
-    """The same parameters on every vertex (tests and free-decay checks); soft (V,) optional mask."""
-    ones = np.ones(num_vertices, np.float32)
-    s = ones if soft is None else np.asarray(soft, np.float32)
-    return TissueParams(ones * freq, ones * zeta, ones * thickness * s, s)
-
-
-def region_of_vertex(regions: Regions, vertex: int) -> str:
-    """The hard region name of one vertex (for error messages)."""
-    return regions.names[int(regions.label[vertex])]
