@@ -1,27 +1,19 @@
-"""Retargeting the shared CMU clips onto the default body (skips without ../shared or the body asset)."""
+"""Retargeting the shipped CMU clips (jsoft/motion/clips) onto the default body (skips without the body asset)."""
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 import jsoft.body as jb
+from jsoft.body import hostmath
 from jsoft.body.model import Body, make_meta
 from jsoft.errors import InputError
 from jsoft.motion import SMPLMotion, load_bvh, mirror, retarget
 from jsoft.motion._batch import aa_to_matrix
-from jsoft.motion.retarget import _body_fk, sole_heights
+from jsoft.motion.retarget import sole_heights
 
-
-def shared_dir() -> Path | None:
-    for cand in (os.environ.get("JSOFT_SHARED"), Path(__file__).resolve().parents[1] / ".." / "shared"):
-        if cand and (Path(cand) / "mocap" / "cmu").is_dir():
-            return Path(cand)
-    return None
-
-
-SHARED = shared_dir()
+CLIPS = Path(__file__).resolve().parents[1] / "jsoft" / "motion" / "clips"
 WALKS = ("02_01", "02_02", "07_01", "07_04", "07_12", "09_12")
 RUNS = ("09_01", "09_02", "09_05", "09_06", "09_09", "09_10", "09_11")
 
@@ -36,9 +28,7 @@ def body():
 
 @pytest.fixture(scope="module")
 def clips():
-    if SHARED is None:
-        pytest.skip("../shared/mocap/cmu not available (set JSOFT_SHARED)")
-    return {p.stem: load_bvh(p) for p in sorted((SHARED / "mocap" / "cmu").glob("*.bvh"))}
+    return {p.name.split(".")[0]: load_bvh(p) for p in sorted(CLIPS.glob("*.bvh.gz"))}
 
 
 @pytest.fixture(scope="module")
@@ -89,7 +79,7 @@ def test_runs_have_running_speed_and_face_where_they_go(clips, retargeted, body)
         speed = _horizontal_speed(r.trans, r.fps).mean()
         assert speed == pytest.approx(raw * r.meta["scale"], rel=0.01)  # scaled to the body's legs
         assert 2.5 < speed < 5.0
-        g, p = _body_fk(body.parents, aa_to_matrix(r.theta).astype(np.float64), rest)
+        g, p = hostmath.forward_kinematics(body.parents, aa_to_matrix(r.theta).astype(np.float64), rest)
         assert np.all(p[:, head, 1] - p[:, hips, 1] > 0.45), name  # upright: head well above the pelvis
         forward = g[:, hips] @ np.array([0.0, 0.0, 1.0])  # the body faces +Z at rest
         travel = (r.trans[-1] - r.trans[0]) / np.linalg.norm(r.trans[-1] - r.trans[0])
@@ -104,7 +94,7 @@ def test_binding_frame_reproduces_the_body_tpose(clips, body):
     # With alignment, the binding frame's arm bones point where the clip's do (8 deg below horizontal).
     r2 = retarget(clips["02_01"], body, drop_tpose=False)
     rest = np.asarray(jb.joints(body, np.zeros(body.num_betas, np.float32)), np.float64)
-    _, p = _body_fk(body.parents, aa_to_matrix(r2.theta[:1]).astype(np.float64), rest)
+    _, p = hostmath.forward_kinematics(body.parents, aa_to_matrix(r2.theta[:1]).astype(np.float64), rest)
     arm, fore = body.joint_index("LeftArm"), body.joint_index("LeftForeArm")
     d = p[0, fore] - p[0, arm]
     assert np.degrees(np.arctan2(-d[1], d[0])) == pytest.approx(8.0, abs=0.5)
@@ -169,7 +159,7 @@ def test_smpl_poses_on_an_smpl_rig_are_passed_through():
 def test_preview_stage_writes_summary_and_images(tmp_path, clips, body):
     from experiments.run import main
 
-    clip = SHARED / "mocap" / "cmu" / "09_10.bvh"
+    clip = CLIPS / "09_10.bvh.gz"
     rc = main(["motion", "--clip", str(clip), "--out", str(tmp_path), "--render", "--frames", "2",
                "--size", "48", "--seconds", "0.2", "--gif-fps", "10"])
     assert rc == 0

@@ -12,7 +12,6 @@ renders.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
@@ -33,9 +32,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from jsoft.body import build
-    from jsoft.files import write_text
+    from jsoft.body.default import PATH
+    from jsoft.files import write_json
 
-    out = Path(args.out) if args.out else build.default_path()
+    out = Path(args.out) if args.out else PATH
     if not args.render_only:
         t0 = time.time()
         report = build.write_default(out, wheel_path=args.wheel, seed=args.seed, n_bodies=args.bodies,
@@ -44,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"wrote {out} ({report['file_bytes'] / 1e6:.2f} MB) in {time.time() - t0:.1f} s")
         folder = Path(args.renders).parent
         folder.mkdir(parents=True, exist_ok=True)
-        write_text(folder / "build.json", json.dumps(report, indent=2) + "\n")
+        write_json(folder / "build.json", report)
     if args.render or args.render_only:
         from jsoft.body import load
 

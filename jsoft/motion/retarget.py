@@ -38,6 +38,7 @@ import dataclasses
 
 import numpy as np
 
+from jsoft.body import hostmath
 from jsoft.errors import InputError
 from jsoft.motion._batch import aa_to_matrix, matrix_to_aa
 from jsoft.motion.amass import SMPLMotion
@@ -135,19 +136,6 @@ def _swing(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.eye(3) + k + k @ k / (1 + c)
 
 
-def _body_fk(parents, rot: np.ndarray, rest: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """NumPy FK of a body: global rotations (..., K, 3, 3), joint positions (..., K, 3) from local rot."""
-    g = np.empty_like(rot)
-    p = np.empty(rot.shape[:-2] + (3,))
-    for j, par in enumerate(parents):
-        if par < 0:
-            g[..., j, :, :], p[..., j, :] = rot[..., j, :, :], rest[j]
-        else:
-            g[..., j, :, :] = g[..., par, :, :] @ rot[..., j, :, :]
-            p[..., j, :] = p[..., par, :] + g[..., par, :, :] @ (rest[j] - rest[par])
-    return g, p
-
-
 def is_synthetic_tpose(motion: BVHMotion, frame: int = 0) -> bool:
     """True when a frame's rotation channels are all whole numbers, not all zero: cgspeed's added T-pose.
 
@@ -187,7 +175,7 @@ def sole_heights(body, beta, rot, trans, rest=None):
         rest = np.asarray(body_joints(body, np.asarray(beta, np.float32)), np.float64)
     beta = np.asarray(beta, np.float64)
     verts = np.asarray(body.template, np.float64)[sel] + np.asarray(body.shapedirs, np.float64)[sel] @ beta
-    g, p = _body_fk(body.parents, np.asarray(rot, np.float64), rest)
+    g, p = hostmath.forward_kinematics(body.parents, np.asarray(rot, np.float64), rest)
     used = np.flatnonzero(w[sel].sum(0) > 0)
     ws = w[sel][:, used]  # (S, U) the few joints these vertices follow
     # Vertex height = sum_u w_su (row 1 of G_u (v_s - J_u) + P_u,y): split into a part linear in v_s
@@ -274,7 +262,7 @@ def retarget_bvh(motion: BVHMotion, body, beta=None, *, binding="auto", end_join
 
     beta = np.zeros(body.num_betas, np.float32) if beta is None else np.asarray(beta, np.float32)
     rest = np.asarray(body_joints(body, beta), np.float64)
-    g_t, p_t = _body_fk(body.parents, aa_to_matrix(np.asarray(body.tpose)).astype(np.float64), rest)
+    g_t, p_t = hostmath.forward_kinematics(body.parents, aa_to_matrix(np.asarray(body.tpose)).astype(np.float64), rest)
 
     # -- the body's binding pose: its T-pose with the aligned bones turned onto the clip's ------------
     # Built top-down so that a joint below an aligned bone keeps its T-pose LOCAL rotation (a hand
