@@ -1,4 +1,5 @@
-"""What every stage shares: standard arguments, config + run folder setup, metrics.json, input checks."""
+"""What every stage shares: standard arguments, config + run folder setup, metrics.json, input checks, and the
+training of one regressor variant (the regress stage's model and the eval stage's ablations)."""
 from __future__ import annotations
 
 import argparse
@@ -9,6 +10,7 @@ from pathlib import Path
 
 from experiments.config import dump, load_config
 from jsoft.errors import InputError, StageOrderError
+from jsoft.files import write_json, write_text
 
 DEFAULT_CONFIG = "experiments/configs/default.yaml"
 
@@ -49,13 +51,6 @@ def setup(args: argparse.Namespace, stage: str) -> tuple[dict, Path]:
     return cfg, run
 
 
-def write_text(path: Path, text: str) -> None:
-    """Atomic text write (temp file in the same folder, fsync, rename): see `jsoft.files`."""
-    from jsoft.files import write_text as _write
-
-    _write(path, text)
-
-
 def read_metrics(run: Path) -> dict:
     path = Path(run) / "metrics.json"
     if not path.exists():
@@ -73,21 +68,8 @@ def update_metrics(run: Path, stage: str, values: dict) -> dict:
     """Replace this stage's part of metrics.json, leaving the other stages' parts alone."""
     metrics = read_metrics(run)
     metrics[stage] = values
-    write_text(Path(run) / "metrics.json", json.dumps(metrics, indent=2, sort_keys=False, default=_jsonable))
+    write_json(Path(run) / "metrics.json", metrics)
     return metrics
-
-
-def _jsonable(x):
-    try:
-        import numpy as np
-
-        if isinstance(x, np.generic):
-            return x.item()
-        if isinstance(x, np.ndarray):
-            return x.tolist()
-    except ImportError:  # pragma: no cover
-        pass
-    raise TypeError(f"{type(x).__name__} is not JSON serialisable")
 
 
 def require(run: Path, paths, stage: str) -> None:
@@ -144,3 +126,49 @@ def clip_files(folder: Path, names=None) -> list[Path]:
             raise InputError(folder, f"no clip named {', '.join(missing)}", "names of .bvh files in the folder")
         files = [stems[n] for n in names]
     return files
+
+
+def train_regressor_variant(run: Path, cfg: dict, body, overrides: dict | None = None, out_dir: Path | None = None,
+                            force: bool = False, records=None, redo_transfer: bool | None = None) -> dict:
+    """Train one regressor variant (the full model, or an ablation via overrides of the regress settings) on
+    the run's training fits and write its regressor.msgpack and model.msgpack; returns the stage report
+    ({} on every process but the main one).
+
+    force retrains from scratch; the transferred sequences are redone too unless redo_transfer is False
+    (variants of one eval run share them, and the records: `jsoft.data.sequences.sequence_records`)."""
+    from jsoft import api, distributed
+    from jsoft.data.sequences import sequence_records, with_gamma
+    from jsoft.data.store import read_splits
+    from jsoft.transfer import assemble, cached_transfer, train_regressor
+
+    rcfg = dict(cfg["regress"], **(overrides or {}))
+    out_dir = Path(out_dir or run)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    soft_params, soft_meta = api.load(run / "soft_ae.msgpack")
+    pose_params, _ = api.load(run / "pose_ae.msgpack")
+    with Timer() as t_prep:
+        if records is None:
+            records = sequence_records(run, read_splits(run)["sequences"]["train"], body, soft_params, pose_params,
+                                       rcfg["mirror"])
+        if not rcfg["mirror"]:
+            records = [r for r in records if not r["mirror"]]
+    with Timer() as t_transfer:
+        folder = run / "logs" / f"transfer{'' if rcfg['mirror'] else '_nomirror'}"
+        extra = cached_transfer(records, rcfg, cfg["seed"], folder,
+                                resume=not (force if redo_transfer is None else redo_transfer)) if rcfg["transfer"] else []
+    with Timer() as t_train:
+        params, history = train_regressor(with_gamma(records + extra, rcfg["raw_theta"]), rcfg, cfg["seed"],
+                                          out_dir / "logs" / "regress_ckpt", resume=not force,
+                                          mesh=distributed.mesh_from_config(cfg))
+    if not distributed.is_main():  # every process trained the same replicated params; one writes them
+        return {}
+    api.save(out_dir / "regressor.msgpack", params, {"format": "jsoft-regressor-1", "config": rcfg})
+    model = assemble(soft_params, pose_params, params, rcfg["raw_theta"])
+    meta = {"fps": api.MODEL_FPS, "raw_theta": rcfg["raw_theta"], "transfer": rcfg["transfer"], "mirror": rcfg["mirror"],
+            "soft_ae": soft_meta.get("config"), "regress": rcfg, "body": body.info.get("name"),
+            "num_betas": body.num_betas, "num_vertices": body.num_vertices}
+    api.save(out_dir / "model.msgpack", model, meta)
+    return {"train_s": t_train.s, "transfer_s": t_transfer.s, "prepare_s": t_prep.s,
+            "sequences": len(records), "transferred_sequences": len(extra),
+            "steps_per_s": history.get("steps_per_s"),
+            "final_loss": float(history["loss"][-1]) if history["loss"] else None}

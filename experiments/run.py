@@ -11,30 +11,21 @@ import importlib
 import signal
 import sys
 
-# Pipeline order; `all` runs the stages of PIPELINE that exist, in this order.
-PIPELINE = ["data", "fit", "ae", "pose", "regress", "eval"]
+from experiments.stages import all as all_stage  # noqa: A004  (the pipeline's order and the `all` stage)
+
 TOOLS = ["body", "motion", "demo", "export", "bench"]
-
-
-def _available(name: str) -> bool:
-    return importlib.util.find_spec(f"experiments.stages.{name}") is not None
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m experiments.run", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="stage", required=True)
-    for name in PIPELINE + TOOLS + ["all"]:
-        if name != "all" and not _available(name):
-            continue
-        if name == "all":
-            p = sub.add_parser("all", help="run every pipeline stage in order")
-            from experiments.stages import all as all_stage  # noqa: A004
-
-            all_stage.add_arguments(p)
+    for name in all_stage.PIPELINE + TOOLS:
+        if not all_stage.available(name):
             continue
         module = importlib.import_module(f"experiments.stages.{name}")
         p = sub.add_parser(name, help=(module.__doc__ or "").strip().splitlines()[0] if module.__doc__ else None)
         module.add_arguments(p)
+    all_stage.add_arguments(sub.add_parser("all", help="run every pipeline stage in order"))
     return parser
 
 

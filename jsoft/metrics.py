@@ -24,19 +24,3 @@ def offset_speed_mm_s(offsets, fps: float, mask=None) -> float:
     if mask is not None:
         s = s[:, np.asarray(mask, bool)]
     return float(1000.0 * s.mean())
-
-
-def magnitude_mm(offsets) -> np.ndarray:
-    """Per-vertex offset magnitude in mm, (..., V, 3) -> (..., V)."""
-    return 1000.0 * np.linalg.norm(np.asarray(offsets), axis=-1)
-
-
-def spectrum(signal, fps: float):
-    """One-sided power spectrum of a (T, ...) signal summed over the trailing axes: (freqs (F,), power (F,)).
-
-    The mean is removed and a Hann window applied, so the peaks sit at the oscillation frequencies.
-    """
-    x = np.asarray(signal, np.float64).reshape(len(signal), -1)
-    x = (x - x.mean(0)) * np.hanning(len(x))[:, None]
-    p = np.sum(np.abs(np.fft.rfft(x, axis=0)) ** 2, axis=1)
-    return np.fft.rfftfreq(len(x), 1.0 / fps), p

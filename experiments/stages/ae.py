@@ -17,9 +17,8 @@ DEFAULTS = {
         "pca_dim_factor": 2,  # P = factor x latent PCA directions around the nonlinear core
         "train_pca": True,
         "dropout": 0.1,
-        # The paper's 1000 assumes its data's balance of the two terms; on ours (offsets in metres, normal
-        # errors ~3e-4) 1000 makes the normal term ~500x the surface term and training raised the held-out
-        # vertex error of a 25-d code from 0.67 (its PCA start) to 0.85 mm. 1.0 improves both terms.
+        # Weight of the normal term against the surface term (the paper's 1000 suits its data's balance of
+        # the two, not ours: docs/measurements/ae.md).
         "lambda_norm": 1.0,
         "epochs": 15,
         "batch_size": 256,
@@ -47,16 +46,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def split_test(splits: dict) -> dict:
-    """Test sequences grouped by what is new in them: the motion (training subject) or the body."""
+    """Test sequences grouped by what is new in them: the motion (training subject) or the body (motion or not)."""
+    from jsoft.data.names import subject_of
+
     train_subjects = set(splits["subjects"]["train"])
     out = {"new_motion": [], "new_body": []}
     for name in splits["sequences"]["test"]:
-        out["new_motion" if name.split("_", 1)[0] in train_subjects else "new_body"].append(name)
+        out["new_motion" if subject_of(name) in train_subjects else "new_body"].append(name)
     return out
 
 
 def load_offsets(run: Path, names, stride: int = 1):
     """Fitted offsets of sequences, stacked: (N, V, 3) float32 metres, subject index (N,), betas per subject."""
+    from jsoft.data.names import subject_of
     from jsoft.data.store import read_fit
 
     deltas, subj, betas, index = [], [], [], {}
@@ -64,7 +66,7 @@ def load_offsets(run: Path, names, stride: int = 1):
         fit = read_fit(run, name)
         keep = ~fit["flagged"].astype(bool)
         off = fit["offsets"][keep][::stride]
-        s = name.split("_", 1)[0]
+        s = subject_of(name)
         if s not in index:
             index[s] = len(betas)
             betas.append(np.asarray(fit["beta"], np.float32))

@@ -3,6 +3,15 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
+
+# Pipeline order; `all` runs the stages of PIPELINE that exist, in this order.
+PIPELINE = ["data", "fit", "ae", "pose", "regress", "eval"]
+
+
+def available(name: str) -> bool:
+    """Whether experiments/stages/<name>.py exists."""
+    return importlib.util.find_spec(f"experiments.stages.{name}") is not None
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -12,19 +21,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from experiments.run import PIPELINE, _available, build_parser
-
-    missing = [s for s in PIPELINE if not _available(s)]
-    present = [s for s in PIPELINE if _available(s)]
+    missing = [s for s in PIPELINE if not available(s)]
+    present = [s for s in PIPELINE if available(s)]
     if not present:
         print("no pipeline stage is implemented yet; missing: " + ", ".join(missing))
         return 0
     for stage in present:
-        argv = [stage, "--config", args.config] + (["--out", args.out] if args.out else [])
+        module = importlib.import_module(f"experiments.stages.{stage}")
+        parser = argparse.ArgumentParser(prog=f"python -m experiments.run {stage}")
+        module.add_arguments(parser)  # the stage's own defaults for every option `all` does not pass
+        argv = ["--config", args.config] + (["--out", args.out] if args.out else [])
         argv += ["--force"] if args.force else []
-        stage_args = build_parser().parse_args(argv)
+        stage_args = parser.parse_args(argv)
+        stage_args.stage = stage
         print(f"== {stage} ==", flush=True)
-        rc = int(importlib.import_module(f"experiments.stages.{stage}").run(stage_args) or 0)
+        rc = int(module.run(stage_args) or 0)
         if rc:
             return rc
     if missing:

@@ -10,9 +10,9 @@ import numpy as np
 DEFAULTS = {
     "data": {
         # Subjects: beta[0] ~ stature (short bodies look female, tall ones male), beta[1] ~ fat (negative =
-        # heavier); the other components are drawn from N(0, 0.5^2) with the run seed. Training has the
-        # heavy (beta[1] = -2.0, phi ~ +1.5) and thin (+2.5, phi ~ -2.2) extremes, test the heaviest (-2.5).
-        # splits.json records each subject's fatness phi and breast score (0 flat chest .. 1 female).
+        # heavier); the other components are drawn from N(0, 0.5^2) with the run seed. Training spans the
+        # heavy and thin extremes, test includes the heaviest (docs/measurements/data.md). splits.json
+        # records each subject's fatness phi and breast score (0 flat chest .. 1 female).
         "train_subjects": [[-1.0, -2.0], [1.0, -1.4], [-0.6, -0.8], [0.8, -0.3], [-1.2, 0.2], [1.2, 0.5],
                            [-0.3, 0.9], [0.4, 2.5]],
         "test_subjects": [[-0.8, -2.5], [0.9, -1.0], [-0.4, 0.4], [1.1, 1.6]],
@@ -67,11 +67,14 @@ def subject_betas(d: dict, num_betas: int, seed: int) -> dict:
 
 
 def plan(d: dict, subjects: dict, clips: list[str]) -> dict:
-    """Which subject performs which motion, and the splits. Motion names: clip ids, '-mirror' for mirrors."""
-    motions = clips + ([f"{c}-mirror" for c in clips] if d["mirrors"] else [])
-    held = {m for m in motions if m.split("-")[0] in set(d["held_out_motions"])}
+    """Which subject performs which motion, and the splits. Motion names: clip ids, and their mirrors
+    (`jsoft.data.names.mirrored`); sequence names '<subject>_<motion>'."""
+    from jsoft.data import names
+
+    motions = clips + ([names.mirrored(c) for c in clips] if d["mirrors"] else [])
+    held = {m for m in motions if names.clip_of(m) in set(d["held_out_motions"])}
     train_motions = [m for m in motions if m not in held]
-    held_motions = [m for m in motions if m in held and not m.endswith("-mirror")]
+    held_motions = [m for m in motions if m in held and not names.is_mirror(m)]
     train_subj = [s for s in subjects if s.startswith("a")]
     test_subj = [s for s in subjects if s.startswith("b")]
     pairs = {"train": [], "test": []}
@@ -85,7 +88,7 @@ def plan(d: dict, subjects: dict, clips: list[str]) -> dict:
     for j, m in enumerate(held_motions):  # new motion, known bodies
         for k in range(d["new_motion_subjects"]):
             pairs["test"].append((train_subj[(j * 3 + k) % len(train_subj)], m))
-    plain = [m for m in train_motions if not m.endswith("-mirror")]
+    plain = [m for m in train_motions if not names.is_mirror(m)]
     for j, s in enumerate(test_subj):  # new bodies: known motions, then new motions
         for k in range(d["test_body_train_motions"]):
             pairs["test"].append((s, plain[(j * 5 + k * 7) % len(plain)]))
@@ -93,9 +96,8 @@ def plan(d: dict, subjects: dict, clips: list[str]) -> dict:
             if held_motions:
                 pairs["test"].append((s, held_motions[(j + k) % len(held_motions)]))
     pairs = {k: sorted(set(v)) for k, v in pairs.items()}
-    name = lambda s, m: f"{s}_{m}"
     return {"subjects": {"train": train_subj, "test": test_subj},
-            "sequences": {k: [name(s, m) for s, m in v] for k, v in pairs.items()},
+            "sequences": {k: [names.join(s, m) for s, m in v] for k, v in pairs.items()},
             "motions": {"train": train_motions, "held_out": sorted(held)}}
 
 
@@ -155,7 +157,7 @@ def run(args: argparse.Namespace) -> int:
     )
     from jsoft.data.store import read_splits
     from jsoft.sim import SimConfig
-    from jsoft.sim.regions import breast_prominence, breast_score, fatness, paint
+    from jsoft.body.regions import breast_prominence, breast_score, fatness, paint
 
     cfg, run_dir = setup(args, "data")
     d = cfg["data"]
@@ -191,12 +193,10 @@ def run(args: argparse.Namespace) -> int:
         if summary is None:  # another process of a multi-host run: its sequences are written, process 0 merges
             return 0
     if args.validate:
-        from jsoft.sim import (
-            validate as sim_validate,  # the simulator's own dataset report
-        )
+        from experiments.stages.data_validation import validate_dataset  # the simulator's own dataset report
 
         with Timer() as t_val:
-            summary["validation"] = sim_validate.validate_dataset(run_dir, body, splits, config=config)
+            summary["validation"] = validate_dataset(run_dir, body, splits, config=config)
         summary["validate_s"] = t_val.s
         print(f"data: validation in {t_val.s:.0f} s -> {out / 'validation.json'}; "
               f"fat ratio {summary['validation']['fat_ratio']:.1f}, linearity residual "
@@ -214,6 +214,7 @@ def _simulate(args, cfg, run_dir, body, files, subjects, splits, names, config, 
 
     from experiments.common import Timer
     from jsoft import distributed
+    from jsoft.data import names as seqnames
     from jsoft.data.dyna import DynaFile, write_dyna
     from jsoft.data.store import write_splits, write_truth
     from jsoft.files import read_npz, save_npz, write_text
@@ -233,9 +234,8 @@ def _simulate(args, cfg, run_dir, body, files, subjects, splits, names, config, 
     sim = Simulator(body, config, batch=d["batch"], regions=regions, devices=devices)
     jobs, frames_total = [], 0
     for n in todo:
-        subject, motion = n.split("_", 1)
-        clip, mirrored = motion.split("-")[0], motion.endswith("-mirror")
-        theta, trans = motion_of(files[clip], body, subjects[subject], mirrored, d)
+        subject, motion = seqnames.split(n)
+        theta, trans = motion_of(files[seqnames.clip_of(motion)], body, subjects[subject], seqnames.is_mirror(motion), d)
         jobs.append(Job(n, subjects[subject], theta, trans))
         frames_total += len(theta)
     heavy = min(subjects, key=lambda s: subjects[s][1])
@@ -258,8 +258,8 @@ def _simulate(args, cfg, run_dir, body, files, subjects, splits, names, config, 
                         contact_fraction=ev.stats["contact_fraction"])
             save_npz(parts / f"{job.name}.npz", {"vertices": verts}, compressed=False)
             stats_all[job.name] = ev.stats
-            subject = job.name.split("_", 1)[0]
-            if subject in (heavy, thin) and subject not in renders and job.name.split("_", 1)[1].startswith("09"):
+            subject, motion = seqnames.split(job.name)
+            if subject in (heavy, thin) and subject not in renders and motion.startswith("09"):
                 (run_dir / "renders").mkdir(exist_ok=True)
                 path = run_dir / "renders" / f"data_{subject}.png"
                 render_subject(body, f"{subject} b1={subjects[subject][1]:+.1f}", job.beta, verts, offs, d["renders"], path)

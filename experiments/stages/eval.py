@@ -33,7 +33,7 @@ VARIANTS = {
     "gru_only": {"ar_order": 0},
     "full": {},
 }
-FPS = 60.0
+FPS = 60.0  # the models' rate (jsoft.api.MODEL_FPS): renders are resampled to it
 
 
 def check_config(cfg: dict) -> str | None:
@@ -47,146 +47,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from experiments.common import add_stage_arguments
 
     add_stage_arguments(parser)
-
-
-def test_groups(splits: dict) -> dict:
-    """Test sequences by what is new: the motion, the body, or both (motion names drop the subject part)."""
-    train_subjects = set(splits["subjects"]["train"])
-    train_motions = {n.split("_", 1)[1] for n in splits["sequences"]["train"]}
-    groups = {"new_motion": [], "new_body": [], "new_both": []}
-    for name in splits["sequences"]["test"]:
-        subject, motion = name.split("_", 1)
-        if subject in train_subjects:
-            groups["new_motion"].append(name)
-        else:
-            groups["new_body" if motion in train_motions else "new_both"].append(name)
-    return groups
-
-
-# ---------------------------------------------------------------------------------------------------
-# Models under test: each a function (theta, trans, beta) -> offsets (T, V, 3)
-
-
-def regressor_model(params):
-    from jsoft import api
-
-    @jax.jit
-    def predict(theta, trans, beta):
-        return api.apply(params, api.descriptor(params, theta, trans, FPS), beta)
-
-    return lambda th, tr, b: np.asarray(predict(jnp.asarray(th, jnp.float32), jnp.asarray(tr, jnp.float32),
-                                                jnp.asarray(b, jnp.float32)))
-
-
-def dyna_model(run, body, names, latent, seed):
-    from jsoft.data.store import read_fit
-    from jsoft.models import dyna_baseline
-    from jsoft.sim.regions import fatness
-
-    seqs = []
-    for name in names:
-        f = read_fit(run, name)
-        keep = ~f["flagged"].astype(bool)
-        if keep.all():
-            seqs.append({"offsets": f["offsets"], "theta": f["theta"], "trans": f["trans"],
-                         "phi": float(fatness(body, f["beta"]))})
-    n = sum(len(s["offsets"]) for s in seqs)
-    params, report = dyna_baseline.fit(seqs, latent=min(latent, n - 1), fps=FPS, key=jax.random.key(seed))
-
-    def predict(th, tr, b):
-        return np.asarray(dyna_baseline.predict(params, th, tr, FPS, float(fatness(body, b))))
-
-    return predict, report
-
-
-def zero_model(body):
-    return lambda th, tr, b: np.zeros((len(th), body.num_vertices, 3), np.float32)
-
-
-# ---------------------------------------------------------------------------------------------------
-# Measures
-
-
-def errors_table(run, body, models: dict, groups: dict) -> list[dict]:
-    """Mean offset and posed-vertex error (mm) against the simulator's truth, per model and split."""
-    from jsoft.body import skin
-    from jsoft.data.store import read_truth
-    from jsoft.metrics import vertex_error_mm
-
-    pose = jax.jit(lambda b, th, tr, off: skin(body, b, th, tr, off))
-    rows = []
-    for split, names in groups.items():
-        if not names:
-            continue
-        acc = {m: [0.0, 0.0, 0] for m in models}
-        for name in names:
-            t = read_truth(run, name)
-            truth_posed = np.asarray(pose(t["beta"], t["theta"], t["trans"], t["offsets"]))
-            for m, fn in models.items():
-                pred = fn(t["theta"], t["trans"], t["beta"])
-                posed = np.asarray(pose(t["beta"], t["theta"], t["trans"], pred))
-                n = len(pred)
-                acc[m][0] += vertex_error_mm(pred, t["offsets"]) * n
-                acc[m][1] += vertex_error_mm(posed, truth_posed) * n
-                acc[m][2] += n
-        for m, (o, v, n) in acc.items():
-            rows.append({"model": m, "split": split, "offsets_mm": o / n, "vertices_mm": v / n, "frames": n})
-    return rows
-
-
-def speed_curves(run, body, models: dict, names, beta1, frames: int, batch: int = 8) -> dict:
-    """Mean vertex speed (mm/s) of the offsets vs beta[1] (other betas 0), per model and for the simulator.
-
-    The simulator's own truth comes from simulating each test motion on each shape: all (shape, motion)
-    pairs run as one batched, once-compiled simulation.
-    """
-    from jsoft.data.store import read_truth
-    from jsoft.metrics import offset_speed_mm_s
-    from jsoft.sim import Job, SimConfig, Simulator
-
-    motions = {}
-    for name in names:
-        t = read_truth(run, name)
-        motions[name] = (t["theta"][:frames], t["trans"][:frames])
-    jobs, keys = [], []
-    for i, b1 in enumerate(beta1):
-        beta = np.zeros(body.num_betas, np.float32)
-        beta[1] = b1
-        for name, (th, tr) in motions.items():  # the simulator adds its own burn-in before frame 0
-            jobs.append(Job(f"{name}@beta1={b1}", beta, th, tr))
-            keys.append((i, name, beta))
-    truth = {}
-    chunks: dict[int, list] = {}
-    for ev in Simulator(body, SimConfig(), batch=batch).stream(jobs):
-        if hasattr(ev, "offsets"):
-            chunks.setdefault(ev.job, []).append(ev)
-        else:
-            parts = sorted(chunks.pop(ev.job), key=lambda c: c.start)
-            truth[ev.job] = offset_speed_mm_s(np.concatenate([c.offsets for c in parts]), FPS)
-    out = {"beta1": list(beta1), "truth": [], **{m: [] for m in models}}
-    for i in range(len(beta1)):
-        idx = [j for j, k in enumerate(keys) if k[0] == i]
-        out["truth"].append(float(np.mean([truth[j] for j in idx])))
-        for m, fn in models.items():
-            out[m].append(float(np.mean([offset_speed_mm_s(fn(*motions[keys[j][1]], keys[j][2]), FPS) for j in idx])))
-    return out
-
-
-def runtime_profile(params, rounds: int, avatars=(1, 16, 256)) -> dict:
-    """Median ms per frame of one streaming avatar, split like the paper, and batched avatar-frames/s.
-
-    Measured by `jsoft.bench.bench_inference` (after compilation, interleaved repeats) on the model in
-    its inference form (`jsoft.for_inference`).
-    """
-    from jsoft.bench import bench_inference
-
-    inf = bench_inference(params, rounds=rounds, avatars=avatars, variants=False, progress=lambda msg: None)
-    step = inf["step_ms"]
-    return {"pose_encoder": step["pose_encoder_ms"], "regressor": step["regressor_ms"], "decoder": step["decoder_ms"],
-            "total": step["pose_encoder_ms"] + step["regressor_ms"] + step["decoder_ms"],
-            "whole_frame": step["value"], "jsoft_step": step["jsoft_step_ms"],
-            "frames_per_s": {n: r["value"] for n, r in inf["frames_per_s"].items()},
-            "device": jax.devices()[0].device_kind}
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -282,7 +142,7 @@ def _table(rows, cols, fmt="{:.2f}") -> str:
 
 
 def write_report(run: Path, metrics: dict, renders: dict, claims: list[str]) -> None:
-    from experiments.common import write_text
+    from jsoft.files import write_text
 
     ev = metrics["eval"]
     lines = [f"# jsoft evaluation report: run `{run.name}`", "",
@@ -383,10 +243,12 @@ def claims_of(errors, curves) -> list[str]:
 def run(args: argparse.Namespace) -> int:
     import platform
 
-    from experiments.common import Timer, load_body, read_metrics, require, setup, update_metrics
-    from experiments.stages import regress
+    from experiments.common import Timer, load_body, read_metrics, require, setup, train_regressor_variant, update_metrics
     from jsoft import api, distributed
+    from jsoft.data import names
+    from jsoft.data.sequences import sequence_records
     from jsoft.data.store import read_splits
+    from jsoft.evaluation import dyna_model, errors_table, regressor_model, runtime_profile, speed_curves, zero_model
 
     cfg, run_dir = setup(args, "eval")
     for path, stage in (("data/splits.json", "data"), ("fit/summary.json", "fit"), ("soft_ae.msgpack", "ae"),
@@ -398,7 +260,7 @@ def run(args: argparse.Namespace) -> int:
     e = cfg["eval"]
     body = load_body(cfg)
     splits = read_splits(run_dir)
-    groups = test_groups(splits)
+    groups = names.test_groups(splits)
     timings = {}
     # Ablations share the per-sequence descriptors and the transferred sequences with the full model.
     models = {"zero": zero_model(body)}
@@ -414,12 +276,12 @@ def run(args: argparse.Namespace) -> int:
             if records is None:
                 soft, _ = api.load(run_dir / "soft_ae.msgpack")
                 pose, _ = api.load(run_dir / "pose_ae.msgpack")
-                records = regress.sequence_records(run_dir, splits["sequences"]["train"], body, soft, pose,
-                                                   cfg["regress"]["mirror"])
+                records = sequence_records(run_dir, splits["sequences"]["train"], body, soft, pose,
+                                           cfg["regress"]["mirror"])
             print(f"eval: training ablation '{variant}'", flush=True)
             with Timer() as t:
-                regress.train_variant(run_dir, cfg, body, VARIANTS[variant], path.parent, force=args.force, records=records,
-                                      redo_transfer=args.force and not transfer_redone)
+                train_regressor_variant(run_dir, cfg, body, VARIANTS[variant], path.parent, force=args.force,
+                                        records=records, redo_transfer=args.force and not transfer_redone)
             transfer_redone |= args.force and dict(cfg["regress"], **VARIANTS[variant])["transfer"]
             timings[f"{variant}_train_s"] = t.s
         params, _ = api.load(path)

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 from functools import partial
 
 import jax
@@ -44,19 +43,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def test_clip_names(run) -> set[str]:
     """Clip ids of the run's held-out motions (from data/splits.json), which pose training must not see.
 
-    Sequences are named '<subject>_<clip>[-mirror]'. A test sequence of a new body on a training motion
-    shares its clip with training sequences, so only clips that no training sequence performs are
-    held out.
+    A test sequence of a new body on a training motion shares its clip with training sequences, so only
+    clips that no training sequence performs are held out (`jsoft.data.names.held_out_clips`).
     """
-    path = run / "data" / "splits.json"
-    if not path.exists():
+    from jsoft.data.names import held_out_clips
+    from jsoft.data.store import read_splits
+
+    if not (run / "data" / "splits.json").exists():
         return set()
-    seqs = json.loads(path.read_text()).get("sequences", {})
-
-    def clips(names):
-        return {str(n).partition("_")[2].removesuffix("-mirror") for n in names}
-
-    return clips(seqs.get("test", [])) - clips(seqs.get("train", []))
+    return held_out_clips(read_splits(run))
 
 
 def collect_poses(body, files, stride: int, exclude: set[str], progress=True):
@@ -121,12 +116,12 @@ def figure(params, body, theta, config, path, frames: int) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from experiments.common import Timer, clip_files, load_body, mocap_folder, update_metrics
+    from experiments.common import Timer, clip_files, load_body, mocap_folder, setup, update_metrics
     from jsoft import api, distributed
     from jsoft.models import pose_ae
     from jsoft.train import TrainConfig, fit
 
-    cfg, run_dir = setup_stage(args)
+    cfg, run_dir = setup(args, "pose")
     out = run_dir / "pose_ae.msgpack"
     if out.exists() and not args.force:
         print(f"pose: {out} exists (use --force to retrain)")
@@ -166,9 +161,3 @@ def run(args: argparse.Namespace) -> int:
     print(f"pose: mesh error {result['mesh_error_mm']:.1f} mm on {result['poses']} held-out poses "
           f"({result['train_poses']} training poses, {t_train.s:.0f} s)")
     return 0
-
-
-def setup_stage(args):
-    from experiments.common import setup
-
-    return setup(args, "pose")

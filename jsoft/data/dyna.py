@@ -47,14 +47,6 @@ def _h5py():
     return h5py
 
 
-def split_name(name: str) -> tuple[str, str]:
-    """'50004_jiggle_on_toes' -> ('50004', 'jiggle_on_toes'): the subject is everything before the first '_'."""
-    m = _NAME.match(name)
-    if not m:
-        raise ValueError(f"{name!r} is not '<subject>_<sequence>'")
-    return m["subject"], m["sequence"]
-
-
 def find_dyna_files(folder) -> list[Path]:
     """The Dyna-layout files of a folder (any accepted name), sorted."""
     folder = Path(folder)
