@@ -1,4 +1,4 @@
-"""The small public surface: descriptor, apply, step, animate, for_inference, save, load.
+"""The small public surface: descriptor, apply, step, stream_step, animate, for_inference, save, load.
 
 A trained model is one plain param tree,
     {"pose_ae": E_pose/E_mesh/D_mesh params (absent for the raw-theta ablation),
@@ -63,6 +63,27 @@ def step(params, state, gamma_t, beta):
     """
     state, z = regressor.step(params["regressor"], state, gamma_t, beta)
     return state, soft_ae.decode(params["soft_ae"], z)
+
+
+def stream_init(params, batch_shape=()):
+    """Carry (a dict of arrays with leading dims batch_shape) of `stream_step` before a sequence's first frame."""
+    gamma_size = params["regressor"]["norm"]["gamma"]["mean"].shape[-1]
+    return {"state": init_state(params, batch_shape),
+            "motion": _descriptor.causal_init(_descriptor.pose_size(gamma_size), batch_shape)}
+
+
+def stream_step(params, carry, theta_t, trans_t, beta, fps: float = MODEL_FPS):
+    """Streaming from poses: (carry, theta_t (..., K, 3), trans_t (..., 3) metres, beta (..., B)) -> (carry, offsets (..., V, 3)).
+
+    The causal descriptor (`jsoft.models.descriptor.causal_step`, which sees no future frame) then `step`.
+    Its derivative terms are backward differences where `descriptor` takes central ones, so the offsets
+    differ from `apply(params, descriptor(...), beta)` (the terms and frames: `causal_step`); `apply` on
+    the causal descriptors gives the same numbers.
+    """
+    pose = params.get("pose_ae")
+    motion, gamma = _descriptor.causal_step(pose, carry["motion"], theta_t, trans_t, fps, raw_theta=pose is None)
+    state, offsets = step(params, carry["state"], gamma, beta)
+    return {"state": state, "motion": motion}, offsets
 
 
 def animate(params, body: Body, beta, theta, trans, fps: float = MODEL_FPS):
