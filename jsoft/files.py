@@ -1,6 +1,8 @@
 """File helpers shared by the readers and writers: one-line errors in, atomic writes out.
 
     arrays = read_npz(path, "an AMASS sequence")     # dict of arrays, or InputError naming the file
+    with open_npz(path, "a model") as z:              # lazy: arrays read on demand, object arrays
+        v = z["v_template"]; z.skipped                #   skipped (never unpickled) and listed
     save_npz(path, arrays)                            # temp file + rename: never half-written
     write_text(path, text)
     write_json(path, {"mm": np.float32(2.5), "cfg": config})   # numpy, NamedTuples -> JSON
@@ -9,7 +11,8 @@
 Reading: a damaged archive can fail anywhere inside numpy/zipfile/zlib (BadZipFile, zlib.error,
 a tokenizer error in the .npy header, NotImplementedError for an odd zip version, ...). Which one
 is an accident of where the damage sits, so every failure while *decoding the container* becomes
-one InputError; what the arrays mean is checked by each reader afterwards.
+one InputError; what the arrays mean is checked by each reader afterwards. Object arrays are
+never unpickled (a data file must not run code): the .npz readers skip them and list them.
 """
 from __future__ import annotations
 
@@ -17,14 +20,15 @@ import io
 import json
 import os
 import tempfile
-from collections.abc import Callable
+import zipfile
+from collections.abc import Callable, Iterable
 from typing import Any
 
 import numpy as np
 
 from jsoft.errors import InputError, describe
 
-__all__ = ["read_bytes", "read_npz", "save_npz", "to_jsonable", "write_bytes", "write_json", "write_text"]
+__all__ = ["NpzArchive", "open_npz", "read_bytes", "read_npz", "save_npz", "to_jsonable", "write_bytes", "write_json", "write_text"]
 
 
 def read_bytes(path: str | os.PathLike, expected: str | None = None, limit: int = -1) -> bytes:
@@ -40,17 +44,111 @@ def read_bytes(path: str | os.PathLike, expected: str | None = None, limit: int 
         raise InputError(path, f"cannot read ({err.strerror or describe(err)})", expected) from None
 
 
-def read_npz(path: str | os.PathLike, expected: str | None = None) -> dict[str, np.ndarray]:
-    """Every array of an .npz archive (object arrays refused: a data file must not run code)."""
+def read_npz(path: str | os.PathLike, expected: str | None = None, keys: Iterable[str] | None = None) -> dict[str, np.ndarray]:
+    """The arrays of an .npz archive by name: all of them, or only `keys` (names it lacks are left out).
+
+    Object arrays (pickled Python objects) are never unpickled: they are left out too. Use `open_npz`
+    to learn which keys were skipped, or to read a few arrays of a large archive one at a time.
+    """
+    with open_npz(path, expected) as z:
+        return z.read(keys)
+
+
+def open_npz(path: str | os.PathLike, expected: str | None = None) -> "NpzArchive":
+    """Open an .npz archive lazily: `with open_npz(p, "an AMASS sequence") as z: poses = z["poses"]`.
+
+    Opening reads only the zip directory and each member's small .npy header; an array is read when
+    it is asked for. Any failure to decode the container is one InputError naming the file.
+    """
     if read_bytes(path, expected, limit=2) != b"PK":
         raise InputError(path, "not a readable .npz archive (no zip signature)", expected)
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
-    except MemoryError:
-        raise InputError(path, "an array header asks for more memory than there is (corrupt file?)", expected) from None
-    except Exception as err:  # noqa: BLE001 - see the module docstring: any decode failure is a bad file
-        raise InputError(path, f"damaged .npz archive ({describe(err)})", expected) from None
+    return NpzArchive(path, expected)
+
+
+class NpzArchive:
+    """An open .npz archive (see `open_npz`): a read-only mapping from key to array, read on demand.
+
+        z.keys            tuple of the plain array keys, in archive order
+        z.skipped         tuple of keys never read: object arrays (pickles) and non-.npy members
+        key in z, z[key], z.get(key, default), z.read(keys=None) -> dict
+    `z[key]` of a skipped key is an InputError that says why; of an absent key a KeyError.
+    """
+
+    def __init__(self, path: str | os.PathLike, expected: str | None = None):
+        self.path, self._expected = os.fspath(path), expected
+        self._zip = None
+        self._decoding(self._open)
+
+    def _open(self) -> None:
+        self._zip = zipfile.ZipFile(self.path)
+        members, skipped = {}, []
+        for info in self._zip.infolist():
+            key = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
+            with self._zip.open(info) as f:
+                dtype = _npy_dtype(f)
+            if dtype is None or dtype.hasobject:
+                skipped.append(key)
+            else:
+                members[key] = info
+        self._members, self.keys, self.skipped = members, tuple(members), tuple(skipped)
+
+    def _decoding(self, fn: Callable[[], Any]) -> Any:
+        """fn(), with any failure while decoding the container as one InputError (see the module docstring)."""
+        try:
+            return fn()
+        except InputError:
+            raise
+        except MemoryError:
+            self.close()
+            raise InputError(self.path, "an array header asks for more memory than there is (corrupt file?)", self._expected) from None
+        except Exception as err:  # noqa: BLE001 - any decode failure is a bad file
+            self.close()
+            raise InputError(self.path, f"damaged .npz archive ({describe(err)})", self._expected) from None
+
+    def __contains__(self, key: object) -> bool:
+        return key in self._members
+
+    def __getitem__(self, key: str) -> np.ndarray:
+        if key in self.skipped:
+            raise InputError(self.path, f"'{key}' is not a plain array (an object array or other member), which is never unpickled",
+                             self._expected)
+        info = self._members[key]  # KeyError for an absent key, as a mapping does
+
+        def read():
+            with self._zip.open(info) as f:
+                return np.lib.format.read_array(f, allow_pickle=False)
+
+        return self._decoding(read)
+
+    def get(self, key: str, default: Any = None) -> Any:
+        return self[key] if key in self._members else default
+
+    def read(self, keys: Iterable[str] | None = None) -> dict[str, np.ndarray]:
+        """The arrays named in `keys` that the archive holds (all plain arrays when None)."""
+        return {k: self[k] for k in (self.keys if keys is None else keys) if k in self._members}
+
+    def close(self) -> None:
+        if self._zip is not None:
+            self._zip.close()
+            self._zip = None
+
+    def __enter__(self) -> "NpzArchive":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _npy_dtype(f) -> np.dtype | None:
+    """The dtype in an .npy header (the stream is left after the header), or None for a non-.npy member."""
+    if f.read(6) != b"\x93NUMPY":
+        return None
+    major, minor = f.read(2)
+    # Format 3.0 differs from 2.0 only in the header's text encoding (utf-8 field names).
+    read_header = np.lib.format.read_array_header_1_0 if major == 1 else np.lib.format.read_array_header_2_0
+    if (major, minor) not in ((1, 0), (2, 0), (3, 0)):
+        raise ValueError(f"unknown .npy format version {major}.{minor}")
+    return read_header(f)[2]
 
 
 def save_npz(path: str | os.PathLike, arrays: dict, compressed: bool = True) -> None:
@@ -141,27 +239,4 @@ def _fsync_dir(folder: str) -> None:
         pass
     finally:
         os.close(fd)
-
-
-def _plain(obj: Any) -> Any:
-    """JSON-ready copy: NamedTuples -> dicts, tuples -> lists, numpy/JAX scalars and arrays -> numbers/lists."""
-    if isinstance(obj, dict):
-        return {k if isinstance(k, str) else str(k): _plain(v) for k, v in obj.items()}
-    if isinstance(obj, tuple) and hasattr(obj, "_asdict"):
-        return _plain(obj._asdict())
-    if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if hasattr(obj, "__array__") and not isinstance(obj, (str, bytes)):
-        return np.asarray(obj).tolist()
-    return obj
-
-
-def write_json(path: str | os.PathLike, obj: Any, *, indent: int | None = 2) -> None:
-    """Write `obj` as JSON to `path` atomically; numpy/JAX scalars and arrays become numbers/lists,
-    NamedTuples (configs) objects. Other non-JSON types raise TypeError before anything is written."""
-    text = json.dumps(_plain(obj), indent=indent)
-    write_bytes(path, (text + "\n").encode("utf-8"))
-
 

@@ -1,13 +1,20 @@
-"""Writers of synthetic SMPL model files in the real layouts (no licensed data).
+"""Writers of synthetic SMPL-family model files in the real layouts (no licensed data).
 
-The `.pkl` writer reproduces what the official files hold: a Python-2-compatible protocol-2 pickle of a
-dict with the 14 SMPL keys, `shapedirs` as a chumpy `Ch` object (module `chumpy.ch`, state {'x': array,
-...}), `J_regressor` as a scipy.sparse csc matrix pickled under module `scipy.sparse.csc`, and
-kintree_table[0, 0] = 4294967295.
+The `.pkl` writers reproduce what the official files hold: a pickle of a dict with the 14 SMPL keys,
+`shapedirs` as a chumpy `Ch` object (module `chumpy.ch`, state {'x': array, ...}), `J_regressor` as a
+scipy.sparse csc matrix pickled under module `scipy.sparse.csc`, and kintree_table[0, 0] = 4294967295.
+`py2_pickle_bytes` writes them as Python 2 did (protocol 0 or 2: `numpy.core.multiarray`, `copy_reg`,
+`__builtin__`, byte strings as STRING / BINSTRING opcodes), `smpl_pkl_bytes` as Python 3 does.
+`family_model` builds SMPL+H (52 joints) and SMPL-X (55 joints) models in the smplx / AMASS `.npz`
+layout; `write_npz_with_objects` writes their object-array keys the way `np.savez` of a dict does.
 """
+import codecs
+import io
 import pickle
+import struct
 import sys
 import types
+import zipfile
 
 import numpy as np
 import scipy.sparse
@@ -16,8 +23,9 @@ from jsoft.body.toy import toy_body
 
 
 def _fake_chumpy():
-    """A throwaway `chumpy.ch` module whose Ch pickles with the same state keys as the real one."""
-    mod = types.ModuleType("chumpy.ch")
+    """Throwaway `chumpy.ch` / `chumpy.ch_ops` modules whose Ch (and the `add` operation) pickle with the
+    same state keys as the real ones: a Ch keeps its array under 'x', an operation its operands 'a', 'b'."""
+    mod, ops = types.ModuleType("chumpy.ch"), types.ModuleType("chumpy.ch_ops")
 
     class Ch:
         def __init__(self, x):
@@ -27,12 +35,33 @@ def _fake_chumpy():
             return {"x": self.x, "_dirty_vars": set(), "_itr": None, "_depends_on_deps": True,
                     "_make_dense": None, "_make_sparse": None}
 
-    Ch.__module__ = "chumpy.ch"
-    Ch.__qualname__ = "Ch"
-    mod.Ch = Ch
+    class add(Ch):  # noqa: N801 - chumpy's name
+        def __init__(self, a, b):
+            self.a, self.b = a, b
+
+        def __getstate__(self):
+            return {"a": self.a, "b": self.b, "_dirty_vars": set(), "_itr": None, "_depends_on_deps": True}
+
+    Ch.__module__, Ch.__qualname__, add.__module__, add.__qualname__ = "chumpy.ch", "Ch", "chumpy.ch_ops", "add"
+    mod.Ch, ops.add = Ch, add
     pkg = types.ModuleType("chumpy")
-    pkg.ch = mod
-    return pkg, mod, Ch
+    pkg.ch, pkg.ch_ops = mod, ops
+    return {"chumpy": pkg, "chumpy.ch": mod, "chumpy.ch_ops": ops}, Ch, add
+
+
+def _with_chumpy(fn):
+    """fn(Ch, add) with the fake chumpy modules importable (the pickler looks classes up by name)."""
+    mods, ch, add = _fake_chumpy()
+    saved = {n: sys.modules.get(n) for n in mods}
+    sys.modules.update(mods)
+    try:
+        return fn(ch, add)
+    finally:
+        for n, m in saved.items():
+            if m is None:
+                sys.modules.pop(n, None)
+            else:
+                sys.modules[n] = m
 
 
 def smpl_dict(seed=0, dense_regressor=False, chumpy=True):
@@ -66,22 +95,61 @@ def smpl_dict(seed=0, dense_regressor=False, chumpy=True):
     return d, reg
 
 
-def smpl_pkl_bytes(d: dict) -> bytes:
-    """d pickled like the official SMPL files: protocol 2, an ndarray shapedirs as a chumpy Ch."""
-    pkg, mod, ch = _fake_chumpy()
-    saved = {n: sys.modules.get(n) for n in ("chumpy", "chumpy.ch")}
-    sys.modules["chumpy"], sys.modules["chumpy.ch"] = pkg, mod
-    try:
-        d = dict(d)
-        if isinstance(d.get("shapedirs"), np.ndarray):
-            d["shapedirs"] = ch(d["shapedirs"])
-        return pickle.dumps(d, protocol=2)
-    finally:
-        for n, m in saved.items():
-            if m is None:
-                sys.modules.pop(n, None)
-            else:
-                sys.modules[n] = m
+def _as_chumpy(d: dict, ch, add, chumpy_op: bool) -> dict:
+    d = dict(d)
+    if isinstance(d.get("shapedirs"), np.ndarray):
+        x = d["shapedirs"]
+        # An operation object: what a file saved from a live chumpy computation holds (x = x/2 + x/2).
+        d["shapedirs"] = add(ch(x / 2), ch(x / 2)) if chumpy_op else ch(x)
+    return d
+
+
+def smpl_pkl_bytes(d: dict, protocol: int = 2, chumpy_op: bool = False) -> bytes:
+    """d pickled by Python 3 like the official SMPL files: an ndarray shapedirs as a chumpy Ch."""
+    return _with_chumpy(lambda ch, add: pickle.dumps(_as_chumpy(d, ch, add, chumpy_op), protocol=protocol))
+
+
+# Module names as Python 2 with numpy 1.x and scipy < 1.8 wrote them.
+_PY2_MODULES = {"numpy._core.multiarray": "numpy.core.multiarray", "scipy.sparse._csc": "scipy.sparse.csc",
+                "scipy.sparse._csr": "scipy.sparse.csr", "copyreg": "copy_reg", "builtins": "__builtin__"}
+
+
+class _Py2Pickler(pickle._Pickler):
+    """Writes what Python 2's pickle wrote: str as a byte string (STRING / BINSTRING), Python 2 module names."""
+
+    dispatch = pickle._Pickler.dispatch.copy()
+
+    def save_bytes(self, obj, data=None):
+        data = obj if data is None else data
+        if self.proto == 0:
+            self.write(b"S'" + codecs.escape_encode(data)[0] + b"'\n")  # escape_encode escapes quotes too
+        elif len(data) < 256:
+            self.write(pickle.SHORT_BINSTRING + bytes([len(data)]) + data)
+        else:
+            self.write(pickle.BINSTRING + struct.pack("<i", len(data)) + data)
+        self.memoize(obj)
+
+    def save_str(self, obj):  # Python 2's keys and names were byte strings
+        self.save_bytes(obj, obj.encode("latin1"))
+
+    dispatch[bytes] = save_bytes
+    dispatch[str] = save_str
+
+    def save_global(self, obj, name=None):
+        name = name or obj.__qualname__
+        module = _PY2_MODULES.get(obj.__module__, obj.__module__)
+        self.write(pickle.GLOBAL + module.encode() + b"\n" + name.encode() + b"\n")
+        self.memoize(obj)
+
+
+def py2_pickle_bytes(d: dict, protocol: int = 2, chumpy_op: bool = False) -> bytes:
+    """d pickled as Python 2 pickled the official SMPL files (protocol 0 or 2), shapedirs as a chumpy Ch."""
+    def dump(ch, add):
+        buf = io.BytesIO()
+        _Py2Pickler(buf, protocol=protocol).dump(_as_chumpy(d, ch, add, chumpy_op))
+        return buf.getvalue()
+
+    return _with_chumpy(dump)
 
 
 def write_smpl_pkl(path, seed=0, dense_regressor=False, legacy_csc_module=True):
@@ -101,3 +169,77 @@ def write_smpl_npz(path, seed=0):
     d = {k: v for k, v in d.items() if k not in ("pose_training_info", "J_regressor_prior")}
     np.savez(path, **d)
     return d, reg
+
+
+# SMPL's first 22 joints (the body), then the family's extra joints: 15 per hand under each wrist
+# (index, middle, pinky, ring, thumb, 3 each, as smplx orders them) and, for SMPL-X, jaw and eyes under the head.
+_BODY_PARENTS = (-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19)
+
+
+def family_parents(family: str) -> tuple:
+    parents = list(_BODY_PARENTS) + ([15, 15, 15] if family == "smplx" else [])
+    for wrist in (20, 21):
+        for _ in range(5):
+            base = len(parents)
+            parents += [wrist, base, base + 1]
+    return tuple(parents)
+
+
+def family_model(family: str, shape_columns: int, seed: int = 0) -> dict:
+    """A small synthetic SMPL+H / SMPL-X model in the smplx `.npz` layout (4 vertices per joint).
+
+    SMPL-X carries the hand PCA, landmark and UV keys of the real files (unused by a body);
+    `shape_columns` is 16 for AMASS's SMPL+H, 400 (300 shape + 100 expression) or 20 for SMPL-X.
+    """
+    rng = np.random.default_rng(seed)
+    parents = family_parents(family)
+    k = len(parents)
+    joints = np.zeros((k, 3))
+    for j, p in enumerate(parents[1:], 1):
+        joints[j] = joints[p] + rng.uniform(-0.1, 0.1, 3) + np.array([0.0, 0.05, 0.0])
+    v = 4 * k
+    template = np.repeat(joints, 4, axis=0) + rng.normal(scale=0.02, size=(v, 3))
+    owner = np.repeat(np.arange(k), 4)
+    weights = np.zeros((v, k))
+    weights[np.arange(v), owner] = 0.7
+    weights[np.arange(v), [max(parents[j], 0) for j in owner]] += 0.3
+    reg = np.zeros((k, v))
+    reg[owner, np.arange(v)] = 0.25
+    kintree = np.stack([np.array(parents, np.int64), np.arange(k)])
+    kintree[0, 0] = 4294967295
+    d = {
+        "v_template": template, "f": np.concatenate([np.stack([4 * j + np.array([0, 1, 2]), 4 * j + np.array([0, 2, 3])])
+                                                     for j in range(k)]).astype(np.uint32),
+        "shapedirs": rng.normal(scale=0.01, size=(v, 3, shape_columns)),
+        "posedirs": rng.normal(scale=0.001, size=(v, 3, 9 * (k - 1))),
+        "J_regressor": reg, "kintree_table": kintree, "weights": weights,
+    }
+    if family == "smplh":
+        d.update({"J": reg @ template, "weights_prior": weights, "bs_style": np.array("lbs"), "bs_type": np.array("lrotmin")})
+    else:
+        for side in "lr":
+            d[f"hands_components{side}"] = rng.normal(size=(45, 45))
+            d[f"hands_mean{side}"] = rng.normal(scale=0.1, size=45)
+            d[f"hands_coeffs{side}"] = rng.normal(size=(10, 45))
+        d.update({"lmk_faces_idx": np.arange(51) % len(d["f"]), "lmk_bary_coords": np.full((51, 3), 1 / 3),
+                  "dynamic_lmk_faces_idx": np.zeros((79, 17), np.int64), "dynamic_lmk_bary_coords": np.full((79, 17, 3), 1 / 3),
+                  "vt": rng.uniform(size=(v, 2)), "ft": d["f"].astype(np.int64)})
+    return d
+
+
+def family_objects(family: str) -> dict:
+    """The object-array keys of the released files: SMPL-X's joint / part tables and its stray
+    `allow_pickle`; for SMPL+H a pickled sparse `J_regressor_prior` (an .npz saved from the pickle's dict)."""
+    if family == "smplh":
+        return {"J_regressor_prior": scipy.sparse.csc_matrix(np.eye(3))}
+    names = [f"joint{j}" for j in range(55)]
+    return {"joint2num": {n: j for j, n in enumerate(names)}, "part2num": {n: j for j, n in enumerate(names)},
+            "allow_pickle": True}
+
+
+def write_npz_with_objects(path, arrays: dict, objects: dict) -> None:
+    """An .npz as `np.savez(path, **d)` writes a dict holding Python objects (each a 0-d object array)."""
+    with zipfile.ZipFile(path, "w") as z:
+        for key, value in {**arrays, **{k: np.array(o, dtype=object) for k, o in objects.items()}}.items():
+            with z.open(key + ".npy", "w") as f:
+                np.lib.format.write_array(f, np.asanyarray(value), allow_pickle=True)

@@ -10,13 +10,14 @@ from reference import lbs_reference
 from smpl_files import smpl_dict, write_smpl_npz, write_smpl_pkl
 
 
-def _check_skins_like_reference(body, d, reg):
+def check_skins_like_reference(body, d, reg):
+    """The loaded body poses like the textbook SMPL formula on the file's own arrays (its shape columns)."""
     rng = np.random.default_rng(5)
     beta = rng.normal(size=body.num_betas).astype(np.float32)
     theta = (rng.normal(size=(body.num_joints, 3)) * 0.5).astype(np.float32)
     trans = np.array([0.1, 0.2, -0.3], np.float32)
-    ref = lbs_reference(d["v_template"], np.asarray(d["shapedirs"] if not hasattr(d["shapedirs"], "x") else d["shapedirs"].x),
-                        d["posedirs"], reg, body.parents, d["weights"], beta, theta, trans)
+    shapedirs = np.asarray(d["shapedirs"] if not hasattr(d["shapedirs"], "x") else d["shapedirs"].x)[..., :body.num_betas]
+    ref = lbs_reference(d["v_template"], shapedirs, d["posedirs"], reg, body.parents, d["weights"], beta, theta, trans)
     np.testing.assert_allclose(np.asarray(jb.skin(body, beta, theta, trans)), ref, atol=3e-5)
 
 
@@ -34,14 +35,14 @@ def test_smpl_pickle_loads_without_chumpy_and_skins(tmp_path, dense, legacy):
     assert body.info["source"] == "smpl-pkl" and body.info["bs_type"] == "lrotmin"
     np.testing.assert_array_equal(body.mirror_vertices, d["vert_sym_idxs"])
     np.testing.assert_allclose(body.j_template, reg @ d["v_template"], atol=1e-6)
-    _check_skins_like_reference(body, d, reg)
+    check_skins_like_reference(body, d, reg)
 
 
 def test_smpl_npz_and_jsoft_round_trip(tmp_path):
     d, reg = write_smpl_npz(tmp_path / "SMPL_NEUTRAL.npz")
     body = jb.load(tmp_path / "SMPL_NEUTRAL.npz")
     assert body.info["source"] == "smpl-npz"
-    _check_skins_like_reference(body, d, reg)
+    check_skins_like_reference(body, d, reg)
     jb.save(body, tmp_path / "mine.npz")
     again = jb.load(tmp_path / "mine.npz")
     for field in ("template", "faces", "shapedirs", "posedirs", "j_template", "j_shapedirs", "weights", "mirror_vertices"):

@@ -1,155 +1,47 @@
-"""Reading and writing body model files.
+"""Reading and writing body model files (what is read from each: docs/model-files.md).
 
 Formats:
-  * the official SMPL `.pkl` (Python-2 pickles holding chumpy `Ch` objects and a scipy.sparse csc
-    J_regressor), read WITHOUT chumpy or scipy: a restricted unpickler maps those classes to small
-    stand-ins that keep the raw arrays;
-  * SMPL `.npz` (smplx / human_body_prior layout: dense J_regressor, kintree_table);
+  * the SMPL family's model files: SMPL (24 joints), SMPL+H (52: hands) and SMPL-X (55: jaw, eyes,
+    hands), as `.pkl` (Python-2 or Python-3 pickles, protocols 0-5, holding chumpy `Ch` objects and
+    scipy.sparse matrices) or `.npz` (smplx / human_body_prior / AMASS layout). Pickles are read WITHOUT
+    chumpy or scipy and without running code (jsoft.body.smpl_pickle). `.npz` archives are read lazily, only the keys a
+    body uses; object arrays are never unpickled (their names go to the body's `info["skipped_keys"]`);
   * jsoft's own body `.npz` (`format` = "jsoft-body-1"), written by `save`.
 Every problem raises `InputError` naming the file; nothing is returned half-loaded.
 """
 from __future__ import annotations
 
-import io as _io
 import json
 import os
-import pickle
+import re
 
 import numpy as np
 
 from jsoft.body.model import Body, make_meta, to_numpy
+from jsoft.body.smpl_pickle import SKIPPED, plain, read_pickle
 from jsoft.errors import InputError, describe
-from jsoft.files import read_bytes, read_npz, save_npz
+from jsoft.files import open_npz, read_bytes, save_npz
 
 FORMAT = "jsoft-body-1"
+# Joint names and order as the smplx package names them (smplx/joint_names.py).
 SMPL_JOINT_NAMES = (
     "pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee", "spine2", "left_ankle",
     "right_ankle", "spine3", "left_foot", "right_foot", "neck", "left_collar", "right_collar", "head",
     "left_shoulder", "right_shoulder", "left_elbow", "right_elbow", "left_wrist", "right_wrist",
     "left_hand", "right_hand",
 )
-# Largest dense joint regressor we build from a sparse one (SMPL-X: 55 x 10475 = 0.6 M entries). A damaged
-# shape field must give an error, not a many-gigabyte allocation.
-_MAX_DENSE = 50_000_000
+_HAND_JOINT_NAMES = tuple(f"{side}_{finger}{i}" for side in ("left", "right")
+                          for finger in ("index", "middle", "pinky", "ring", "thumb") for i in (1, 2, 3))
+SMPLH_JOINT_NAMES = SMPL_JOINT_NAMES[:22] + _HAND_JOINT_NAMES
+SMPLX_JOINT_NAMES = SMPL_JOINT_NAMES[:22] + ("jaw", "left_eye_smplhf", "right_eye_smplhf") + _HAND_JOINT_NAMES
+# The model family is told by its joint count, as smplx / human_body_prior tell it.
+FAMILIES = {24: ("smpl", SMPL_JOINT_NAMES), 52: ("smplh", SMPLH_JOINT_NAMES), 55: ("smplx", SMPLX_JOINT_NAMES)}
 # Old key names accepted by the official SMPL loader.
 _ALIASES = {"default_v": "v_template", "template_v": "v_template", "joint_regressor": "J_regressor",
             "blendshapes": "posedirs", "joints": "J"}
-
-
-# ---------------------------------------------------------------------------------------------------
-# Pickle stand-ins
-
-
-class _ChumpyStandIn:
-    """Replaces chumpy.ch.Ch (and its subclasses): keeps the wrapped array from the pickled state."""
-
-    def __setstate__(self, state):
-        self.state = state
-
-    def array(self):
-        # A loop, not recursion: a damaged pickle can make an object wrap itself.
-        obj = self
-        for _ in range(32):
-            state = getattr(obj, "state", None)
-            state = state if isinstance(state, dict) else {}
-            key = next((k for k in ("x", "a", "r") if k in state), None)
-            if key is None:
-                break
-            if not isinstance(state[key], _ChumpyStandIn):
-                return np.asarray(state[key])
-            obj = state[key]
-        raise ValueError("a chumpy object without an 'x' array")
-
-
-class _SparseStandIn:
-    """Replaces scipy.sparse csc/csr/coo matrices: keeps data/indices/indptr/shape, densifies on demand."""
-
-    def __init__(self, *args, **kwargs):
-        self.state = {}
-
-    def __setstate__(self, state):
-        self.state = state if isinstance(state, dict) else {}
-
-    def array(self, name):
-        st = self.state
-        shape = tuple(int(s) for s in st.get("_shape", st.get("shape", ())))
-        if len(shape) != 2 or min(shape) < 0 or shape[0] * shape[1] > _MAX_DENSE:
-            raise ValueError(f"sparse {name} has shape {shape}, not a 2-D matrix of a body model's size")
-        data = np.asarray(st["data"], np.float64)
-        if "indptr" in st:
-            indices, indptr = np.asarray(st["indices"]).astype(np.int64), np.asarray(st["indptr"]).astype(np.int64)
-            csr = self._kind == "csr"
-            major, minor = (shape[0], shape[1]) if csr else (shape[1], shape[0])
-            # Negative indices would wrap around silently in numpy: check the whole layout first.
-            if (indptr.shape != (major + 1,) or indptr[0] != 0 or np.any(np.diff(indptr) < 0)
-                    or indptr[-1] != len(data) or indices.shape != data.shape
-                    or (len(indices) and (indices.min() < 0 or indices.max() >= minor))):
-                raise ValueError(f"sparse {name} has inconsistent data/indices/indptr for shape {shape}")
-            out = np.zeros(shape)
-            for k in range(len(indptr) - 1):
-                lo, hi = int(indptr[k]), int(indptr[k + 1])
-                if csr:
-                    out[k, indices[lo:hi]] = data[lo:hi]
-                else:
-                    out[indices[lo:hi], k] = data[lo:hi]
-            return out
-        if "row" in st and "col" in st:
-            row, col = np.asarray(st["row"]).astype(np.int64), np.asarray(st["col"]).astype(np.int64)
-            if (row.shape != data.shape or col.shape != data.shape
-                    or (len(row) and (row.min() < 0 or row.max() >= shape[0] or col.min() < 0 or col.max() >= shape[1]))):
-                raise ValueError(f"sparse {name} has row/col indices outside its shape {shape}")
-            out = np.zeros(shape)
-            np.add.at(out, (row, col), data)
-            return out
-        raise ValueError(f"sparse {name} has an unknown layout")
-
-
-def _sparse_class(kind: str):
-    return type(f"_{kind}StandIn", (_SparseStandIn,), {"_kind": kind})
-
-
-class _SmplUnpickler(pickle.Unpickler):
-    """Only numpy, builtins and the chumpy/scipy stand-ins may be constructed: an SMPL file is data."""
-
-    _SAFE_NUMPY = {("numpy", "ndarray"), ("numpy", "dtype"), ("numpy.core.multiarray", "_reconstruct"),
-                   ("numpy._core.multiarray", "_reconstruct"), ("numpy.core.multiarray", "scalar"),
-                   ("numpy._core.multiarray", "scalar"), ("numpy", "float64"), ("numpy", "int64")}
-
-    def find_class(self, module, name):
-        if module.startswith("chumpy"):
-            return _ChumpyStandIn
-        if module.startswith("scipy.sparse"):
-            kind = "csr" if "csr" in name else "coo" if "coo" in name else "csc"
-            return _sparse_class(kind)
-        if (module, name) in self._SAFE_NUMPY:
-            return super().find_class(module, name)
-        if module in ("copy_reg", "copyreg") and name == "_reconstructor":
-            import copyreg
-
-            return copyreg._reconstructor
-        if module == "_codecs" and name == "encode":  # how protocol 2 stores bytes written by Python 3
-            import _codecs
-
-            return _codecs.encode
-        if module in ("__builtin__", "builtins") and name in ("object", "set", "frozenset", "slice", "complex", "bytearray"):
-            import builtins
-
-            return getattr(builtins, name)
-        raise pickle.UnpicklingError(f"refusing to load {module}.{name} from a model file")
-
-
-def _plain(value, name):
-    """A pickled value as a plain ndarray/str: chumpy -> array, sparse -> dense, bytes/0-d -> str."""
-    if isinstance(value, _ChumpyStandIn):
-        return value.array()
-    if isinstance(value, _SparseStandIn):
-        return value.array(name)
-    if isinstance(value, bytes):
-        return value.decode("latin1")
-    if isinstance(value, np.ndarray) and value.dtype.kind in "SU" and value.ndim == 0:
-        v = value.item()
-        return v.decode("latin1") if isinstance(v, bytes) else v
-    return value
+# The keys a body is built from (with their aliases): an .npz reader reads these and nothing else.
+_SMPL_KEYS = ("v_template", "f", "shapedirs", "posedirs", "kintree_table", "J_regressor", "weights", "vert_sym_idxs",
+              "bs_style", "bs_type", "gender", "hands_meanl", "hands_meanr", *_ALIASES)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -164,8 +56,9 @@ def _check(path, cond, problem, expected=None):
 def _array(path, d, key, ndim=None, dtype=np.float32):
     if key not in d:
         raise InputError(path, f"missing key '{key}'", "a body model with " + ", ".join(sorted(d)) + f" and '{key}'")
+    value = plain(d[key], key, path)
     try:
-        a = np.asarray(d[key])
+        a = np.asarray(value)
         if dtype is not None:
             with np.errstate(over="ignore", invalid="ignore"):  # overflow becomes inf, refused just below
                 a = a.astype(dtype)
@@ -223,21 +116,83 @@ def validate(body: Body, path=None) -> Body:
 # Readers
 
 
-def _from_smpl_dict(d: dict, path, source: str) -> Body:
-    d = {_ALIASES.get(k, k): v for k, v in d.items()}
-    d = {k: _plain(v, k) for k, v in d.items()}
+def shape_columns(family: str | None, n: int) -> tuple[slice, slice]:
+    """(shape, expression) columns of an n-column shapedirs, split as smplx splits them.
+
+    SMPL-X stores expression directions after the shape ones: 300 + 100 in the 2020 files (400
+    columns), 10 + 10 in the first release (20 columns; smplx reads any file under 400 columns this
+    way). SMPL and SMPL+H have no expression: every column is shape (SMPL v1.1: 300, AMASS SMPL+H: 16).
+    """
+    if family != "smplx":
+        return slice(0, n), slice(n, n)
+    if n >= 400:
+        return slice(0, 300), slice(300, 400)
+    return slice(0, min(n, 10)), slice(min(n, 10), min(n, 20))
+
+
+def _text(d: dict, key: str, path) -> str | None:
+    """d[key] as text (str, bytes or a 0-d string array), None when absent or anything else."""
+    try:
+        value = plain(d[key], key, path) if key in d else None
+    except (InputError, ValueError):  # an unusable descriptive key is ignored, not an error
+        return None
+    return value if isinstance(value, str) else None
+
+
+_GENDER_WORDS = {"f": "female", "female": "female", "m": "male", "male": "male", "neutral": "neutral"}
+
+
+def _gender(d: dict, path) -> tuple[str, str] | None:
+    """(gender, where it was read) from a `gender` key, else the file name, else its folder's name.
+
+    Official names carry it: basicModel_f_lbs_..., basicmodel_m_lbs_..., SMPLX_NEUTRAL.npz,
+    AMASS's smplh/female/model.npz.
+    """
+    word = (_text(d, "gender", path) or "").strip().lower()
+    if word in ("female", "male", "neutral"):
+        return word, "content"
+    full = os.path.abspath(os.fspath(path))
+    for where, text in (("file name", os.path.splitext(os.path.basename(full))[0]),
+                        ("folder name", os.path.basename(os.path.dirname(full)))):
+        found = {_GENDER_WORDS[t] for t in re.split(r"[^a-z]+", text.lower()) if t in _GENDER_WORDS}
+        if len(found) == 1:
+            return found.pop(), where
+    return None
+
+
+def _optional(path, d, key, ndim, dtype):
+    """An optional array (`_array` rules), or None when absent or unusable: it never fails a load."""
+    try:
+        return _array(path, d, key, ndim, dtype) if key in d else None
+    except InputError:
+        return None
+
+
+def _mirror_joints(names: tuple[str, ...]) -> np.ndarray:
+    swap = [n.replace("left_", "@").replace("right_", "left_").replace("@", "right_") for n in names]
+    return np.asarray([names.index(n) for n in swap], np.int32)
+
+
+def _from_smpl_dict(d: dict, path, source: str, skipped: tuple[str, ...] = ()) -> Body:
+    """A body from an SMPL-family model's raw values; only the keys a body uses are converted."""
+    d = {**{_ALIASES[k]: v for k, v in d.items() if k in _ALIASES}, **d}  # a real key wins over its alias
+    d.update({k: SKIPPED for k in skipped if k not in d})
     template = _array(path, d, "v_template", 2)
     v = template.shape[0]
     faces = _array(path, d, "f", 2, None).astype(np.int64)
-    shapedirs = _array(path, d, "shapedirs", 3)
     kintree = _array(path, d, "kintree_table", 2, None).astype(np.int64)
     _check(path, kintree.shape[0] == 2, f"kintree_table has shape {kintree.shape}", "(2, K)")
-    parents = kintree[0].copy()
-    # The root's parent is stored as uint32(-1) = 4294967295 (or -1 after conversions).
-    parents[(parents >= kintree.shape[1]) | (parents < 0)] = -1
+    k = kintree.shape[1]
     order = kintree[1]
-    _check(path, np.array_equal(order, np.arange(len(order))), "kintree_table row 1 is not 0..K-1")
-    k = len(parents)
+    _check(path, np.array_equal(np.sort(order), np.arange(k)), "kintree_table row 1 is not a permutation of 0..K-1")
+    parents = np.empty(k, np.int64)
+    parents[order] = kintree[0]
+    # The root's parent is stored as uint32(-1) = 4294967295 (or -1 after conversions).
+    parents[(parents >= k) | (parents < 0)] = -1
+    family, names = FAMILIES.get(k, (None, tuple(f"joint_{j}" for j in range(k))))
+    stored = _array(path, d, "shapedirs", 3)
+    shape, expression = shape_columns(family, stored.shape[-1])
+    shapedirs = stored[..., shape]
     reg = _array(path, d, "J_regressor", 2, np.float64)
     _check(path, reg.shape == (k, v), f"J_regressor {reg.shape} vs {k} joints and {v} vertices", f"({k}, {v})")
     weights = _array(path, d, "weights", 2)
@@ -245,26 +200,34 @@ def _from_smpl_dict(d: dict, path, source: str) -> Body:
     with np.errstate(over="ignore", invalid="ignore"):  # overflow -> inf, refused by validate()
         j_template = (reg @ template.astype(np.float64)).astype(np.float32)
         j_shapedirs = np.einsum("kv,vcb->kcb", reg, shapedirs.astype(np.float64)).astype(np.float32)
-    mirror = None
-    if "vert_sym_idxs" in d:
-        m = np.asarray(d["vert_sym_idxs"]).astype(np.int32)
-        if m.shape == (v,) and m.min() >= 0 and m.max() < v and np.all(m[m] == np.arange(v)):
-            mirror = m
-    names = SMPL_JOINT_NAMES if k == 24 else tuple(f"joint_{j}" for j in range(k))
-    mirror_joints = None
-    if k == 24:
-        mj = [names.index(n.replace("left_", "@").replace("right_", "left_").replace("@", "right_")) for n in names]
-        mirror_joints = np.asarray(mj, np.int32)
+    mirror = _optional(path, d, "vert_sym_idxs", 1, np.int32)
+    if mirror is not None and not (mirror.shape == (v,) and mirror.min() >= 0 and mirror.max() < v
+                                   and np.all(mirror[mirror] == np.arange(v))):
+        mirror = None
     info = {"source": source, "units": "m", "up": "+y", "forward": "+z", "file": os.path.basename(os.fspath(path))}
-    for key in ("bs_style", "bs_type", "gender"):
-        if isinstance(d.get(key), str):
-            info[key] = d[key]
+    if family is not None:
+        info["model"] = family
+    for key in ("bs_style", "bs_type"):
+        if _text(d, key, path) is not None:
+            info[key] = _text(d, key, path)
+    found = _gender(d, path)
+    if found is not None:
+        info["gender"], info["gender_from"] = found
+    if expression.stop > expression.start:
+        # The Body has no expression field yet: the expression directions are not loaded (zero expression).
+        info["expression_components"] = expression.stop - expression.start
+    for key, side in (("hands_meanl", "left"), ("hands_meanr", "right")):
+        mean = _optional(path, d, key, 1, np.float32)
+        if mean is not None and mean.shape == (45,):  # smplx adds it to the hand pose unless flat_hand_mean
+            info[f"hands_mean_{side}"] = [float(x) for x in mean]
+    if skipped:
+        info["skipped_keys"] = sorted(skipped)
     info["zero_posedirs"] = not bool(np.any(posedirs))
     body = Body(
         template=template, faces=faces.astype(np.int32), shapedirs=shapedirs, posedirs=posedirs,
         j_template=j_template, j_shapedirs=j_shapedirs, weights=weights, mirror_vertices=mirror,
-        mirror_joints=mirror_joints, tpose=None, parents=tuple(int(p) for p in parents),
-        joint_names=names, meta=make_meta(info),
+        mirror_joints=None if family is None else _mirror_joints(names), tpose=None,
+        parents=tuple(int(p) for p in parents), joint_names=names, meta=make_meta(info),
     )
     return validate(body, path)
 
@@ -285,29 +248,25 @@ def _converted(fn, d: dict, path, *args) -> Body:
 
 
 def _load_pickle(path) -> Body:
-    raw = read_bytes(path, "an SMPL .pkl")
-    try:
-        d = _SmplUnpickler(_io.BytesIO(raw), encoding="latin1").load()
-    except MemoryError:
-        raise InputError(path, "not a readable SMPL pickle (it asks for more memory than there is)") from None
-    except Exception as err:  # noqa: BLE001 - the restricted unpickler builds only numpy/builtin objects,
-        # so whatever fails while decoding (opcode, numpy state, codec, recursion) is a damaged file.
-        raise InputError(path, f"not a readable SMPL pickle ({describe(err)})") from None
-    if not isinstance(d, dict):
-        raise InputError(path, f"the pickle holds a {type(d).__name__}", "a dict of SMPL model arrays")
-    return _converted(_from_smpl_dict, d, path, "smpl-pkl")
+    return _converted(_from_smpl_dict, read_pickle(path), path, "smpl-pkl")
 
 
 def _load_npz(path) -> Body:
-    d = read_npz(path, "an SMPL .npz or a jsoft body .npz")
-    if "format" in d:
-        fmt = str(d["format"])
+    with open_npz(path, "an SMPL-family model .npz or a jsoft body .npz") as z:
+        names = set(z.keys) | set(z.skipped)
+        if "format" in names:
+            d, source = z.read(), None
+        elif names & {"v_template", "default_v", "template_v"}:
+            d, source = z.read(_SMPL_KEYS), "smpl-npz"
+        else:
+            raise InputError(path, "unknown body file layout (no 'format' and no 'v_template' key)",
+                             "a jsoft body .npz or an SMPL / SMPL+H / SMPL-X model .npz")
+        skipped = z.skipped
+    if source is None:
+        fmt = str(d["format"]) if "format" in d else "an object array"
         _check(path, fmt == FORMAT, f"unknown body format '{fmt[:40]}'", FORMAT)
         return _converted(_from_jsoft_dict, d, path)
-    if "v_template" in d:
-        return _converted(_from_smpl_dict, d, path, "smpl-npz")
-    raise InputError(path, "unknown body file layout (no 'format' and no 'v_template' key)",
-                     "a jsoft body .npz or an SMPL .npz")
+    return _converted(_from_smpl_dict, d, path, source, skipped)
 
 
 def _from_jsoft_dict(d: dict, path) -> Body:
@@ -329,7 +288,12 @@ def _from_jsoft_dict(d: dict, path) -> Body:
 
 
 def load(path) -> Body:
-    """Read a body model: SMPL .pkl, SMPL .npz (smplx / human_body_prior layout) or a jsoft body .npz."""
+    """Read a body model: an SMPL / SMPL+H / SMPL-X .pkl or .npz, or a jsoft body .npz.
+
+    SMPL-family bodies get the family's joint names (24 / 52 / 55 joints, as smplx names them) and
+    only the shape blend shapes (SMPL-X's expression ones are split off and not loaded); `info` records
+    the model, gender, skipped object keys and the expression size. See docs/model-files.md.
+    """
     path = os.fspath(path)
     head = read_bytes(path, "a body model file (.pkl or .npz)", limit=4)
     if head[:2] == b"PK":
