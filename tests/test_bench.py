@@ -13,6 +13,8 @@ import types
 import pytest
 
 from jsoft import bench
+from jsoft.bench import scaling
+from jsoft.bench.external import call_external, run_external
 from jsoft.body.toy import toy_body
 
 REQUIRED = [("inference", "step_ms"), ("inference", "frames_per_s"), ("fit", "frames_per_s"), ("sim", "frames_per_s"),
@@ -37,7 +39,7 @@ def test_machine_info_describes_the_machine():
 
 def test_external_benchmarks_missing_or_failing_are_reported(monkeypatch):
     monkeypatch.setitem(sys.modules, "fake_bench_missing", types.ModuleType("fake_bench_missing"))
-    r = bench._external("fake_bench_missing", {}, 50.0, progress=lambda s: None)
+    r = call_external("fake_bench_missing", {}, 50.0, progress=lambda s: None)
     assert r["status"] == "missing" and r["frames_per_s"]["met"] is None
 
     failing = types.ModuleType("fake_bench_failing")
@@ -47,14 +49,27 @@ def test_external_benchmarks_missing_or_failing_are_reported(monkeypatch):
 
     failing.benchmark = broken
     monkeypatch.setitem(sys.modules, "fake_bench_failing", failing)
-    r = bench._external("fake_bench_failing", {}, 50.0, progress=lambda s: None)
+    r = call_external("fake_bench_failing", {}, 50.0, progress=lambda s: None)
     assert r["status"].startswith("error: RuntimeError")
 
     working = types.ModuleType("fake_bench_ok")
     working.benchmark = lambda frames: {"frames_per_s": 80.0, "compile_s": 1.5}
     monkeypatch.setitem(sys.modules, "fake_bench_ok", working)
-    r = bench._external("fake_bench_ok", {"frames": 4}, 50.0, progress=lambda s: None)
+    r = call_external("fake_bench_ok", {"frames": 4}, 50.0, progress=lambda s: None)
     assert r["status"] == "ok" and r["frames_per_s"]["met"] is True and r["compile_s"] == 1.5
+
+
+def test_child_process_reports_a_module_without_benchmark():
+    r = run_external("jsoft.bench.targets", {}, 50.0, timeout_s=120.0)
+    assert r["status"] == "missing" and r["frames_per_s"]["target"] == 50.0 and r["process_wall_s"] > 0
+
+
+def test_scaling_row_and_table():
+    row = scaling.run_one("train", 1)
+    assert row["workload"] == "train" and row["devices"] == 1 and row["rate"] > 0 and row["unit"] == "samples/s"
+    row["speedup"] = 1.0
+    table = scaling.table([row])
+    assert table.startswith("| workload | devices |") and "| train | 1 |" in table and "1.00x" in table
 
 
 def test_cli_rejects_unknown_sections(tmp_path, capsys):

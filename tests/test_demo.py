@@ -50,8 +50,8 @@ def toy_setup(tmp_path_factory):
 
 def test_player_matches_apply_and_loops(toy_setup):
     body, params, folder = toy_setup
-    clip = viewer.load_clip(folder / "sway.npz", body, params)
-    assert clip.num_frames == 120 and clip.gamma.shape[0] == 120
+    clip = viewer.load_clip(folder / "sway.npz", body)
+    assert clip.num_frames == 120 and clip.name == "sway"
     beta = np.array([0.5, -0.5, 0.0, 0.0], np.float32)
     player = viewer.Player(params, body, [clip], beta)
     player.set_playing(False)
@@ -59,8 +59,13 @@ def test_player_matches_apply_and_loops(toy_setup):
     for _ in range(9):
         player._advance()
         frames.append(player.vertices)
-    # Frame by frame through jsoft.step == the whole sequence through jsoft.apply, then skinning.
-    offsets = jax.jit(jsoft.apply)(params, jnp.asarray(clip.gamma[:10]), jnp.asarray(beta))
+    # The player's frames == jsoft.stream_step from its initial carry over the same frames, then skinning.
+    stream = jax.jit(jsoft.stream_step)
+    carry, offsets = jsoft.stream_init(params), []
+    for t in range(10):
+        carry, off = stream(params, carry, jnp.asarray(clip.theta[t]), jnp.asarray(clip.trans[t]), jnp.asarray(beta))
+        offsets.append(off)
+    offsets = jnp.stack(offsets)
     skin = jax.jit(lambda *a: jsoft.body.skin(body, *a))
     ref = skin(jnp.asarray(beta), jnp.asarray(clip.theta[:10]), jnp.asarray(clip.trans[:10]), offsets)
     np.testing.assert_allclose(np.stack(frames), np.asarray(ref), atol=2e-5)
@@ -81,7 +86,7 @@ def test_player_matches_apply_and_loops(toy_setup):
 
 def test_player_tick_follows_real_time(toy_setup):
     body, params, folder = toy_setup
-    player = viewer.Player(params, body, [viewer.load_clip(folder / "sway.npz", body, params)])
+    player = viewer.Player(params, body, [viewer.load_clip(folder / "sway.npz", body)])
     assert not player.tick(100.0)  # the first tick starts the clock
     assert player.tick(100.0 + 5.5 / 60) and player.t == 5
     assert player.tick(100.0 + 60.0) and player.t == 13  # far behind: at most 8 frames, then drop time
@@ -106,8 +111,7 @@ def test_model_evaluation_sustains_60_fps_on_the_default_body():
     params, _ = cached_model("default", pose_latent=10, pose_hidden=256, mesh_pcs=64, soft_latent=50,
                              soft_hidden=256, reg_hidden=256, poses=96)
     theta, trans = (np.asarray(a) for a in _motion(body.num_joints, 120))
-    gamma = np.asarray(viewer._descriptor(params, jnp.asarray(theta), jnp.asarray(trans), 60.0))
-    result = viewer.benchmark(params, body, viewer.Clip("synthetic", theta, trans, gamma), frames=300)
+    result = viewer.benchmark(params, body, viewer.Clip("synthetic", theta, trans), frames=300)
     print(json.dumps(result))
     assert result["fps_median"] >= 60.0, result
 

@@ -1,18 +1,21 @@
 """An interactive web viewer (viser): a body whose soft tissue the trained model drives live.
 
-    player = Player(params, body, [load_clip("02_01.bvh", body, params)])
+    player = Player(params, body, [load_clip(jsoft.motion.find_clip("02_01"), body)])
     serve(player, port=8080)          # http://127.0.0.1:8080, blocks until Ctrl-C
 
-The model runs frame by frame in the server: each displayed frame is one call of a function jitted once,
-    frame(params, body, state, gamma_t, beta, theta_t, trans_t, soft) -> (state, vertices (V, 3), |Delta| (V,))
-= `jsoft.step` (GRU regressor + soft-tissue decoder) then skinning, with beta, the soft-tissue switch
-(0 or 1, multiplying the offsets) and the motion frame as ARGUMENTS, so moving a shape slider never
-recompiles. gamma (T, D) is precomputed per clip with `jsoft.descriptor` (it does not depend on beta).
-The GUI shows the model's evaluation rate (frames per second of `frame`, measured around each call with
-the result ready, i.e. step + skinning, not the browser's drawing) and the display rate.
+The model runs frame by frame in the server, as a game loop would: each displayed frame is one call of
+a function jitted once,
+    frame(params, body, carry, theta_t, trans_t, beta, soft) -> (carry, vertices (V, 3), |Delta| (V,))
+= `jsoft.stream_step` (pose encoder, causal descriptor, GRU regressor, soft-tissue decoder) then
+skinning, with beta, the soft-tissue switch (0 or 1, multiplying the offsets) and the motion frame as
+ARGUMENTS, so moving a shape slider never recompiles. The causal descriptor sees no future frame: its
+derivatives are backward differences where `jsoft.descriptor` takes central ones (see
+`jsoft.models.descriptor.causal_step`). The GUI shows the model's evaluation rate (frames per second
+of `frame`, measured around each call with the result ready, i.e. stream step + skinning, not the
+browser's drawing) and the display rate.
 
-The GRU state carries the soft tissue's history, so a shape change takes effect from the next frame
-on, as in the paper's demo; while paused, the current frame is re-evaluated from the state before it.
+The carry holds the soft tissue's history, so a shape change takes effect from the next frame on, as in
+the paper's demo; while paused, the current frame is re-evaluated from the carry before it.
 Motion plays at 60 fps in real time; when the machine falls behind, several model frames run per
 display frame (every frame still goes through the GRU) and the display drops the ones in between.
 
@@ -23,11 +26,9 @@ Units: metres, Y up, +Z forward (the scene's up direction is set to +Y); colours
 from __future__ import annotations
 
 import dataclasses
-import os
 import threading
 import time
 import zlib
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -36,106 +37,40 @@ import numpy as np
 import jsoft
 from jsoft.body import Body, skin
 from jsoft.errors import InputError, JsoftError
+from jsoft.motion import PIPELINE_FPS, clip_name, read_motion
 from jsoft.viz.export import colormap
 
-FPS = 60.0
+FPS = PIPELINE_FPS  # the model's rate, and the playback rate
 BANDS = 8
 CLAY = (184, 188, 204)
-CLIP_SUFFIXES = (".bvh", ".npz")
 
 
 @dataclasses.dataclass(frozen=True)
 class Clip:
-    """A motion on the body's rig at 60 fps: theta (T, K, 3), trans (T, 3) metres, gamma (T, D)."""
+    """A motion on the body's rig at 60 fps: theta (T, K, 3), trans (T, 3) metres."""
 
     name: str
     theta: np.ndarray
     trans: np.ndarray
-    gamma: np.ndarray
 
     @property
     def num_frames(self) -> int:
         return int(self.theta.shape[0])
 
 
-def _motion_api():
-    """load_bvh, load_amass, retarget, resample from `jsoft.motion` (its package exports, or its modules)."""
-    import jsoft.motion as jm
-
-    if all(hasattr(jm, n) for n in ("load_bvh", "load_amass", "retarget", "resample")):
-        return jm.load_bvh, jm.load_amass, jm.retarget, jm.resample
-    from jsoft.motion.amass import load_amass
-    from jsoft.motion.bvh import load_bvh
-    from jsoft.motion.resample import resample
-    from jsoft.motion.retarget import retarget
-
-    return load_bvh, load_amass, retarget, resample
+def load_clip(path, body: Body, *, max_frames: int | None = None) -> Clip:
+    """A clip ready to play: the motion at 60 fps on the body's rig (`jsoft.motion.read_motion`)."""
+    theta, trans = read_motion(path, body, fps=FPS, max_frames=max_frames)
+    return Clip(clip_name(path), theta, trans)
 
 
-def read_motion(path, body: Body, beta=None, fps: float = FPS, max_frames: int | None = None):
-    """theta (T, K, 3), trans (T, 3) metres at `fps` on `body`'s rig, from a motion file.
-
-    Accepts a BVH file or an AMASS sequence .npz (both retargeted with `jsoft.motion.retarget`, at shape
-    `beta`, default the mean), or a .npz of an already retargeted motion with arrays theta (T, K, 3),
-    trans (T, 3) and fps (). Other rates are resampled by time; `max_frames` keeps the first frames.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "no such motion file", "a .bvh or .npz file")
-    load_bvh, load_amass, retarget, resample = _motion_api()
-    suffix = path.suffix.lower()
-    if suffix == ".bvh":
-        theta, trans, src_fps = retarget(load_bvh(path), body, beta)
-    elif suffix == ".npz":
-        with np.load(path, allow_pickle=False) as f:
-            keys = set(f.files)
-            if {"theta", "trans", "fps"} <= keys:
-                theta, trans, src_fps = f["theta"], f["trans"], float(f["fps"])
-            else:
-                keys = None
-        if keys is None:
-            theta, trans, src_fps = retarget(load_amass(path, body=body), body)
-    else:
-        raise InputError(path, f"unknown motion format {path.suffix!r}", "a BVH file or an AMASS .npz")
-    theta = np.asarray(theta, np.float32)
-    trans = np.asarray(trans, np.float32)
-    if theta.ndim != 3 or theta.shape[1:] != (body.num_joints, 3) or trans.shape != (len(theta), 3):
-        raise InputError(path, f"motion of shapes theta {theta.shape}, trans {trans.shape}",
-                         f"theta (T, {body.num_joints}, 3) and trans (T, 3) for this body")
-    if len(theta) == 0:
-        raise InputError(path, "the motion has no frames", "at least one frame")
-    if abs(float(src_fps) - fps) > 1e-6:
-        theta, trans = resample(theta, trans, float(src_fps), fps)
-    if max_frames is not None:
-        theta, trans = theta[:max_frames], trans[:max_frames]
-    return np.asarray(theta, np.float32), np.asarray(trans, np.float32)
-
-
-_descriptor = jax.jit(jsoft.descriptor, static_argnums=3)
-
-
-def load_clip(path, body: Body, params, max_frames: int | None = None) -> Clip:
-    """A clip ready to play: the motion at 60 fps (`read_motion`) and its descriptor gamma (T, D)."""
-    theta, trans = read_motion(path, body, max_frames=max_frames)
-    gamma = np.asarray(_descriptor(params, jnp.asarray(theta), jnp.asarray(trans), FPS), np.float32)
-    return Clip(Path(path).stem, theta, trans, gamma)
-
-
-def clip_files(folder) -> list[Path]:
-    """Motion files (BVH, .npz) directly in `folder`, sorted by name."""
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise InputError(folder, "no such folder", "a folder of .bvh / .npz motion clips")
-    return sorted(p for p in folder.iterdir() if p.suffix.lower() in CLIP_SUFFIXES and p.is_file())
-
-
-def _frame(params, body, state, gamma_t, beta, theta_t, trans_t, soft):
-    """One model frame: (state (H,), vertices (V, 3), offset magnitude (V,) metres)."""
+def _frame(params, body, carry, theta_t, trans_t, beta, soft):
+    """One model frame: (carry, vertices (V, 3), offset magnitude (V,) metres)."""
     nb = params["regressor"]["norm"]["beta"]["mean"].shape[-1]  # static: the model's shape size
-    state, offsets = jsoft.step(params, state, gamma_t, beta[:nb])
+    carry, offsets = jsoft.stream_step(params, carry, theta_t, trans_t, beta[:nb], FPS)
     offsets = offsets * soft
     verts = skin(body, beta, theta_t, trans_t, offsets)
-    return state, verts, jnp.linalg.norm(offsets, axis=-1)
+    return carry, verts, jnp.linalg.norm(offsets, axis=-1)
 
 
 frame_fn = jax.jit(_frame)
@@ -156,7 +91,7 @@ def check_model(params, body: Body, where=None) -> None:
 
 
 class Player:
-    """The demo's state machine: clip, frame index, GRU state, beta and switches; no GUI in here.
+    """The demo's state machine: clip, frame index, streaming carry, beta and switches; no GUI in here.
 
     `tick(now)` advances the motion in real time (60 fps) and returns True when there is a new mesh;
     `vertices`, `magnitude` hold the last evaluated frame; `model_ms` is a running median of the
@@ -192,10 +127,10 @@ class Player:
             self.restart()
 
     def restart(self) -> None:
-        """Frame 0 of the clip with the zero GRU state (the start of a sequence)."""
+        """Frame 0 of the clip with the initial carry (the start of a sequence)."""
         with self.lock:
             self.t = 0
-            self.state_before = jsoft.init_state(self.params)
+            self.carry_before = jsoft.stream_init(self.params)
             self._clock = None
             self._evaluate()
 
@@ -219,23 +154,23 @@ class Player:
             self._clock = None
 
     def _evaluate(self) -> None:
-        """Evaluate frame t from the state before it (keeps that state, so a paused frame can be redone)."""
+        """Evaluate frame t from the carry before it (keeps that carry, so a paused frame can be redone)."""
         c = self.clip
         t0 = time.perf_counter()
-        state, verts, mag = frame_fn(self.params, self.body, self.state_before, c.gamma[self.t], self.beta,
-                                     c.theta[self.t], c.trans[self.t], jnp.float32(1.0 if self.soft else 0.0))
+        carry, verts, mag = frame_fn(self.params, self.body, self.carry_before, c.theta[self.t], c.trans[self.t],
+                                     self.beta, jnp.float32(1.0 if self.soft else 0.0))
         verts, mag = np.asarray(verts), np.asarray(mag)  # waits for the result
         self._times = (self._times + [time.perf_counter() - t0])[-120:]
         self.evaluated += 1
-        self.state_after, self.vertices, self.magnitude = state, verts, mag
+        self.carry_after, self.vertices, self.magnitude = carry, verts, mag
 
     def _advance(self) -> None:
         self.t += 1
-        if self.t >= self.clip.num_frames:  # loop: a new sequence starts from the zero state
+        if self.t >= self.clip.num_frames:  # loop: a new sequence starts from the initial carry
             self.t = 0
-            self.state_before = jsoft.init_state(self.params)
+            self.carry_before = jsoft.stream_init(self.params)
         else:
-            self.state_before = self.state_after
+            self.carry_before = self.carry_after
         self._evaluate()
 
     def tick(self, now: float, max_catch_up: int = 8) -> bool:
@@ -362,7 +297,7 @@ def serve(player: Player, clip_paths: dict | None = None, *, host: str = "127.0.
         if name not in player.clips:
             status.content = f"loading {name} ..."
             try:
-                player.add_clip(load_clip(clip_paths[name], body, player.params, max_frames))
+                player.add_clip(load_clip(clip_paths[name], body, max_frames=max_frames))
             except JsoftError as err:
                 status.content = f"cannot load {name}: {err}"
                 return
@@ -451,12 +386,3 @@ def serve(player: Player, clip_paths: dict | None = None, *, host: str = "127.0.
     finally:
         server.stop()
 
-
-def default_clip_folder() -> Path | None:
-    """The CMU clips shipped beside the repository (shared/mocap/cmu), or $JSOFT_MOCAP, if present."""
-    here = Path(__file__).resolve().parents[2]
-    for cand in (os.environ.get("JSOFT_MOCAP"), "shared/mocap/cmu", here / "shared/mocap/cmu",
-                 here.parent / "shared/mocap/cmu"):
-        if cand and Path(cand).is_dir():
-            return Path(cand)
-    return None

@@ -1,9 +1,9 @@
 """Scaling benchmark of the data-parallel paths: throughput on 1, 2, 4 ... devices.
 
-    python -m jsoft.scaling                          # train, sim and fit on 1, 2, 4 devices; a markdown table
-    python -m jsoft.scaling --devices 1 2 4 8 --workloads train --json scaling.json
+    python -m jsoft.bench.scaling                    # train, sim and fit on 1, 2, 4 devices; a markdown table
+    python -m jsoft.bench.scaling --devices 1 2 4 8 --workloads train --json scaling.json
 
-    rows = jsoft.scaling.measure(devices=(1, 2, 4), workloads=("train", "sim", "fit"))
+    rows = jsoft.bench.scaling.measure(devices=(1, 2, 4), workloads=("train", "sim", "fit"))
 
 Every (workload, device count) runs in a fresh subprocess: JAX fixes its device list when it starts, and
 on a CPU-only machine the devices are forced host devices (XLA_FLAGS=--xla_force_host_platform_device_count=n)
@@ -90,19 +90,20 @@ def _sim(n: int) -> dict:
 
 
 def _fit(n: int) -> dict:
-    from jsoft import distributed, fit
+    from jsoft import distributed
     from jsoft.body.toy import toy_body
+    from jsoft.fit import FitOptions, fit_sequences, synthetic_sequence
 
     body = toy_body(pose_correctives=True)
     frames = 32
-    seqs = [fit.synthetic_sequence(body, frames, seed=i, amplitude=0.4)["meshes"] for i in range(8)]
-    opt = fit.FitOptions(chunk=frames)
+    seqs = [synthetic_sequence(body, frames, seed=i, amplitude=0.4)["meshes"] for i in range(8)]
+    opt = FitOptions(chunk=frames)
     mesh = distributed.data_mesh(n) if n > 1 else None
     t0 = time.perf_counter()
-    fit.fit_sequences(body, seqs, options=opt, devices=mesh)
+    fit_sequences(body, seqs, options=opt, devices=mesh)
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    fit.fit_sequences(body, seqs, options=opt, devices=mesh)
+    fit_sequences(body, seqs, options=opt, devices=mesh)
     return {"rate": frames * len(seqs) / (time.perf_counter() - t0), "unit": "frames/s", "compile_s": compile_s}
 
 
@@ -138,7 +139,7 @@ def measure(devices=(1, 2, 4), workloads=WORKLOADS, timeout: float = 600) -> lis
                 env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count={n}".strip()
             elif n > available:
                 continue
-            cmd = [sys.executable, "-m", "jsoft.scaling", "--worker", workload, str(n)]
+            cmd = [sys.executable, "-m", "jsoft.bench.scaling", "--worker", workload, str(n)]
             out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout, check=False)
             if out.returncode != 0:
                 raise RuntimeError(f"scaling {workload} on {n} devices failed:\n{out.stderr[-2000:]}")
@@ -160,7 +161,7 @@ def table(rows: list[dict]) -> str:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m jsoft.scaling", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m jsoft.bench.scaling", description=__doc__.splitlines()[0])
     parser.add_argument("--devices", type=int, nargs="+", default=[1, 2, 4])
     parser.add_argument("--workloads", nargs="+", choices=WORKLOADS, default=list(WORKLOADS))
     parser.add_argument("--json", help="also write the rows to this file")
@@ -171,9 +172,9 @@ def main(argv=None) -> int:
         return 0
     rows = measure(args.devices, args.workloads)
     if args.json:
-        from jsoft.files import write_text
+        from jsoft.files import write_json
 
-        write_text(args.json, json.dumps(rows, indent=2))
+        write_json(args.json, rows)
     print(table(rows))
     return 0
 
