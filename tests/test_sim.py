@@ -12,7 +12,8 @@ from jsoft.body.toy import toy_body
 from jsoft.errors import InputError, NumericalError
 from jsoft.sim import Chunk, Job, SimConfig, Simulator
 from jsoft.sim import tissue as TI
-from jsoft.sim import validate as VA
+from jsoft.sim.checks import step_motion
+from jsoft.sim.signals import fit_damped_oscillation, peak_decrement
 from jsoft.sim.simulator import _run_chunk, lead_in
 
 BODY = toy_body()
@@ -62,7 +63,17 @@ def bounce(frames=150, seed=0, amp=1.0):
 
 
 def step(frames, at, velocity):
-    return VA.step_motion(BODY, frames, at, velocity)
+    return step_motion(BODY, frames, at, velocity)
+
+
+def test_damped_oscillation_fits_recover_a_known_decay():
+    f, zeta, fps = 4.0, 0.12, 60.0
+    t = np.arange(90) / fps
+    w = 2 * np.pi * f
+    x = np.exp(-zeta * w * t) * np.cos(w * np.sqrt(1 - zeta ** 2) * t)
+    np.testing.assert_allclose(fit_damped_oscillation(x, fps), (f, zeta), rtol=1e-6)
+    f_p, z_p = peak_decrement(x, fps)  # no model: peaks fall on frames, so only roughly
+    assert abs(f_p - f) < 0.1 * f and abs(z_p - zeta) < 0.02
 
 
 def test_galilean_invariance(sim):
@@ -109,7 +120,7 @@ def test_free_decay_per_region_and_nonlinearity(decay_sim):
 
     for j, (name, d) in enumerate(regions):  # 2. free decay: within 5 % and 0.03 of the design
         sig = normal_u(j, (0, 0, 0.1)).mean(1)[46:106]
-        f, z = VA.fit_damped_oscillation(sig, 60.0)
+        f, z = fit_damped_oscillation(sig, 60.0)
         assert abs(f - d.f0) / d.f0 < 0.05, (name, f, d.f0)
         assert abs(z - d.zeta) < 0.03, (name, z, d.zeta)
     n = len(regions)
@@ -117,8 +128,8 @@ def test_free_decay_per_region_and_nonlinearity(decay_sim):
     # 4a. sublinear growth: 12x the velocity step gives well under 12x the (outward) peak
     assert pull.max() < 0.8 * 12 * small.max()
     # 4b. the frequency rises with amplitude (hardening tether)
-    f_small = VA.fit_damped_oscillation(small.mean(1)[46:106], 60.0)[0]
-    f_big = VA.fit_damped_oscillation(pull.mean(1)[46:106], 60.0)[0]
+    f_small = fit_damped_oscillation(small.mean(1)[46:106], 60.0)[0]
+    f_big = fit_damped_oscillation(pull.mean(1)[46:106], 60.0)[0]
     assert f_big > 1.05 * f_small
     # 4c. one-sided contact: inward motion stops at c = 0.4 h, outward goes further
     c = 0.4 * 0.03

@@ -1,5 +1,11 @@
-"""Parametric body models: the `Body` pytree, rotations, skinning and its inverse, model files."""
+"""Parametric body models: the `Body` pytree, rotations, skinning and its inverse, model files.
+
+Submodules imported by name: `jsoft.body.regions` (anatomical regions painted from any rig, fatness and
+breast scores), `jsoft.body.hostmath` (the float64 NumPy twins of `lbs` for host-side code) and
+`jsoft.body.build` (how the embedded default body is made from the MakeHuman assets).
+"""
 from jsoft.body import rotations
+from jsoft.body.default import default
 from jsoft.body.geometry import face_normals, stature, vertex_normals, volume
 from jsoft.body.io import load, save, validate
 from jsoft.body.lbs import (
@@ -16,8 +22,6 @@ from jsoft.body.lbs import (
     vertex_transforms,
 )
 from jsoft.body.model import Body, kinematic_levels, make_meta
-from jsoft.body.default import default  # noqa: E402  (after io: default.py reads files with it)
-
 
 __all__ = [
     "Body", "default", "load", "save", "validate", "skin", "unskin", "shaped", "joints", "pose_feature",

@@ -28,7 +28,8 @@ def rodrigues(aa) -> np.ndarray:
 def shaped(body, beta) -> np.ndarray:
     """Rest vertices T + Bs(beta): beta (B,) -> (V, 3), or (N, B) -> (N, V, 3)."""
     beta = np.asarray(beta, np.float64)
-    return np.asarray(body.template, np.float64) + np.einsum("vcb,...b->...vc", np.asarray(body.shapedirs, np.float64), beta)
+    dirs = np.asarray(body.shapedirs, np.float64)
+    return np.asarray(body.template, np.float64) + np.einsum("vcb,...b->...vc", dirs, beta)
 
 
 def joints(body, beta) -> np.ndarray:
@@ -76,7 +77,8 @@ def volume(vertices, faces) -> np.ndarray:
     """Enclosed volume (...,) of closed, outward-oriented meshes (..., V, 3) (divergence theorem)."""
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces)
-    return np.einsum("...fi,...fi->...f", v[..., f[:, 0], :], np.cross(v[..., f[:, 1], :], v[..., f[:, 2], :])).sum(-1) / 6.0
+    a, b, c = v[..., f[:, 0], :], v[..., f[:, 1], :], v[..., f[:, 2], :]
+    return np.einsum("...fi,...fi->...f", a, np.cross(b, c)).sum(-1) / 6.0
 
 
 def fat_proxy(vertices, faces) -> np.ndarray:

@@ -21,7 +21,7 @@ R'_j = (G'_parent)^-1 G'_j.
 
 Root translation: the posed body pelvis is J0 + trans (SMPL convention), set to s * (BVH hips
 position) with s = body leg length / clip leg length (pelvis joint down to the ankles, vertical, in
-the T-poses: the README's "hip joint -> ankle").
+the T-poses).
 Then the floor: CMU subjects' planted ankles sit 3-10 cm above y = 0 depending on the session, so by
 default (floor="feet") the whole clip is shifted vertically so that the body's lowest foot vertex
 touches the floor y = 0 in the 5th-percentile frame, i.e. on ordinary ground contacts (the feet are
@@ -51,7 +51,7 @@ ALIASES = {"LeftHandFinger1": "LeftHandIndex1", "RightHandFinger1": "RightHandIn
 END_JOINT_WORDS = ("Thumb", "FingerBase", "HandIndex", "HandFinger", "ToeBase")
 # Limb joints whose bone direction is matched exactly at the binding pose (see the module docstring).
 ALIGN_JOINTS = ("LeftUpLeg", "LeftLeg", "RightUpLeg", "RightLeg", "LeftArm", "LeftForeArm", "RightArm", "RightForeArm")
-# Leg joints: the ankles give the leg length (root to ankle, as in ../shared/mocap/README.md).
+# Leg joints: the ankles give the leg length (root joint down to the ankles).
 LEG = (("LeftUpLeg", "LeftFoot"), ("RightUpLeg", "RightFoot"))
 FEET = ("LeftFoot", "RightFoot", "LeftToeBase", "RightToeBase")
 # Joints given their REST world orientation in the body's binding pose: the body's T-pose turns the

@@ -1,11 +1,12 @@
 """Soft-tissue simulation: per-vertex tissue parameters, the tethered-membrane simulator, signal metrics.
 
-    from jsoft.sim import Simulator, SimConfig, Job, simulate, benchmark
+    from jsoft.sim import Simulator, SimConfig, Job, simulate
     from jsoft.sim.tissue import tissue        # per-vertex parameters of a shape
 
-The regions the tissue parameters are painted on belong to the body: `jsoft.body.regions`.
+The regions the tissue parameters are painted on belong to the body (`jsoft.body.regions`); the signal
+metrics are `jsoft.sim.signals`, the controlled checks `jsoft.sim.checks`, the speed benchmark
+`jsoft.bench.sim`.
 """
-from jsoft.sim.benchmark import benchmark, synthetic_motion
 from jsoft.sim.simulator import (
     Chunk,
     Done,
@@ -27,9 +28,7 @@ __all__ = [
     "SimResult",
     "Simulator",
     "TissueParams",
-    "benchmark",
     "choose_substeps",
     "simulate",
-    "synthetic_motion",
     "uniform_tissue",
 ]

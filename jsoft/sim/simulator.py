@@ -3,7 +3,7 @@
 Every soft vertex i carries a world-frame displacement u_i from its skinned position x^_i = A_i v_i + b_i
 (LBS of the rest vertex v_i); the simulated surface is x_i = x^_i + u_i, and the rest-space ground truth
 is Delta_i = A_i^-1 u_i, so LBS(v + Delta) = x exactly (LBS is affine in the rest vertex). Per unit mass,
-in the world frame (simulator.md):
+in the world frame (the design and its measurements: docs/measurements/sim.md):
 
     u'' = a_in                                              inertial forcing, a_in = -x^'' (smoothed)
           - w^2 (1 + |u|^2 / d^2) (P_n + g_t P_t) u         hardening tether, anisotropic in the CURRENT
@@ -43,9 +43,9 @@ from jax.sharding import PartitionSpec as P
 from jsoft.body import hostmath
 from jsoft.body.geometry import neighbours
 from jsoft.body.lbs import has_pose_correctives
+from jsoft.body.regions import Regions, paint, population_stats
 from jsoft.distributed import AXIS, is_sharded
 from jsoft.errors import InputError, NumericalError
-from jsoft.body.regions import Regions, paint, population_stats
 from jsoft.sim.tissue import TissueParams, tissue
 
 GRAVITY = np.array([0.0, -9.81, 0.0])  # m/s^2, Y up
@@ -57,9 +57,8 @@ class SimConfig:
 
     substeps: S per frame (h = 1 / (fps S)); `choose_substeps` picks one from the stiffest vertex.
     fps: frame rate of the input motion and of the output, Hz.
-    tangential_ratio: g_t, tangential / normal tether stiffness (the note suggests ~0.5; at 0.5-0.6 the
-      mixing of normal and tangential modes around thin limbs raised the upper arms' measured damping
-      0.035-0.047 above the design, at 0.7 every region's free decay is within 0.03).
+    tangential_ratio: g_t, tangential / normal tether stiffness (lower values mix normal and tangential
+      modes around thin limbs and raise their damping above the design; docs/measurements/sim.md).
     coupling_length: l, membrane coupling length, m; capped per vertex at coupling_cap x its mean edge
       length so that a fine mesh (face, hands) does not make the coupling arbitrarily stiff.
     neighbour_damping: c_c, 1/s.
@@ -105,8 +104,9 @@ class SimConfig:
 # Arrays the scan consumes
 
 
-class Mesh(NamedTuple):
-    """Shape-independent arrays of one body (shared by every sequence of a batch).
+class BodyArrays(NamedTuple):
+    """Shape-independent arrays of one body (shared by every sequence of a batch): skinning weights, the
+    surface's neighbour graph, pose correctives.
 
     weights (V, K); nb (V, D) int32 neighbour ids (padding points at the vertex itself); real (V, D)
     1 on real neighbours, 0 on padding; inv_e2 (V, D) 1 / |e_ij|^2 (1/m^2, template edge lengths, 0 on
@@ -161,19 +161,20 @@ class State(NamedTuple):
     peak: jax.Array
 
 
-def mesh_arrays(body) -> Mesh:
-    """The body's neighbour table and Laplacian weights (template edge lengths), host-side NumPy -> jnp."""
+def make_body_arrays(body) -> BodyArrays:
+    """The body's skinning weights, neighbour table and Laplacian weights (template edge lengths), host-side
+    NumPy -> jnp."""
     v = np.asarray(body.template, np.float64)
     idx, mask = neighbours(body.faces, len(v))
     e = np.linalg.norm(v[idx] - v[:, None, :], axis=-1)
     inv_e2 = np.where(mask, 1.0 / np.maximum(e, 1e-6) ** 2, 0.0)
     edge_len = np.where(mask, e, 0.0).sum(1) / np.maximum(mask.sum(1), 1)
     pd = np.asarray(body.posedirs, np.float32) if has_pose_correctives(body) else np.zeros((len(v), 3, 0), np.float32)
-    return Mesh(jnp.asarray(body.weights, jnp.float32), jnp.asarray(idx), jnp.asarray(mask, jnp.float32),
-                jnp.asarray(inv_e2, jnp.float32), jnp.asarray(edge_len, jnp.float32), jnp.asarray(pd))
+    return BodyArrays(jnp.asarray(body.weights, jnp.float32), jnp.asarray(idx), jnp.asarray(mask, jnp.float32),
+                      jnp.asarray(inv_e2, jnp.float32), jnp.asarray(edge_len, jnp.float32), jnp.asarray(pd))
 
 
-def shape_arrays(body, beta, params: TissueParams, mesh: Mesh, config: SimConfig) -> Shape:
+def shape_arrays(body, beta, params: TissueParams, body_arrays: BodyArrays, config: SimConfig) -> Shape:
     """Per-shape arrays from tissue parameters (NumPy float32, ready to stack)."""
     rest = hostmath.shaped(body, beta)
     normals = hostmath.vertex_normals(rest, body.faces)
@@ -182,12 +183,12 @@ def shape_arrays(body, beta, params: TissueParams, mesh: Mesh, config: SimConfig
     soft = np.asarray(params.soft, np.float64) * (h > 0)
     omega = 2 * np.pi * f
     d = np.maximum(config.hardening_onset * h, 1e-6)
-    l_eff = np.minimum(config.coupling_length, config.coupling_cap * np.asarray(mesh.edge_len, np.float64))
-    nb_soft = soft[np.asarray(mesh.nb)] * np.asarray(mesh.real)  # (V, D) real neighbours that are soft
+    l_eff = np.minimum(config.coupling_length, config.coupling_cap * np.asarray(body_arrays.edge_len, np.float64))
+    nb_soft = soft[np.asarray(body_arrays.nb)] * np.asarray(body_arrays.real)  # (V, D) real neighbours that are soft
     deg = np.maximum(nb_soft.sum(1, keepdims=True), 1.0)
     # Edge-length-weighted Laplacian, (Lap u)_i = (4 / D_i) sum_j (u_j - u_i) / |e_ij|^2 ~ the surface
     # Laplacian on a fairly regular mesh, whatever its resolution; over soft neighbours only.
-    lap_w = 4.0 * np.asarray(mesh.inv_e2, np.float64) * nb_soft / deg
+    lap_w = 4.0 * np.asarray(body_arrays.inv_e2, np.float64) * nb_soft / deg
     avg_w = nb_soft / deg
     f32 = lambda a: np.asarray(a, np.float32)
     return Shape(
@@ -197,7 +198,7 @@ def shape_arrays(body, beta, params: TissueParams, mesh: Mesh, config: SimConfig
         lap_w=f32(lap_w), lap_sum=f32(lap_w.sum(1)), avg_w=f32(avg_w))
 
 
-def stiffest_rate(shape: Shape, mesh: Mesh, config: SimConfig) -> float:
+def stiffest_rate(shape: Shape, config: SimConfig) -> float:
     """An upper bound (rad/s) on the fastest mode: tether at full hardening plus the coupling's largest
     Laplacian eigenvalue (Gershgorin: twice the row sum of the weights)."""
     soft = np.asarray(shape.soft) > 0
@@ -208,9 +209,9 @@ def stiffest_rate(shape: Shape, mesh: Mesh, config: SimConfig) -> float:
     return float(np.sqrt(w2[soft].max()))
 
 
-def choose_substeps(shapes: Sequence[Shape], mesh: Mesh, config: SimConfig, courant: float = 1.2) -> int:
+def choose_substeps(shapes: Sequence[Shape], config: SimConfig, courant: float = 1.2) -> int:
     """Smallest S with h * (fastest rate) <= courant for every shape (symplectic Euler needs < 2)."""
-    rate = max(stiffest_rate(s, mesh, config) for s in shapes)
+    rate = max(stiffest_rate(s, config) for s in shapes)
     return max(2, int(np.ceil(rate / (config.fps * courant))))
 
 
@@ -329,7 +330,7 @@ def motion_inputs(body, beta, theta, trans, config: SimConfig, burn_in: int = 0)
 
 
 # Small-vector algebra written out component by component: XLA on CPU runs reductions over a length-3
-# axis far slower than the equivalent sums of strided slices (measured ~2x on the whole frame).
+# axis far slower than the equivalent sums of strided slices (docs/measurements/sim.md).
 
 
 def _dot(a, b):
@@ -365,25 +366,25 @@ def _blend(weights, per_joint):
     return out.reshape((weights.shape[0],) + per_joint.shape[1:])
 
 
-def _frame(cfg: SimConfig, mesh: Mesh, shape: Shape, state: State, inputs):
+def _frame(cfg: SimConfig, body_arrays: BodyArrays, shape: Shape, state: State, inputs):
     """Advance every sequence by one frame (S substeps); returns (state, (x, delta)) with (V, 3, N) outputs.
 
     Inside the substep loop each vector is kept as three (V, N) component arrays: XLA on CPU vectorises
-    those cleanly, where (V, 3, N) arrays with length-3 reductions ran ~30 % slower (measured).
+    those cleanly, where (V, 3, N) arrays with length-3 reductions ran slower (docs/measurements/sim.md).
     """
     G, t, Ga, ta, pose = inputs  # (K, 3, 3, N), (K, 3, N), (K, 3, 3, N), (K, 3, N), (P, N)
     S = cfg.substeps
     h = 1.0 / (cfg.fps * S)
-    A = _blend(mesh.weights, G)  # (V, 3, 3, N)
-    b = _blend(mesh.weights, t)  # (V, 3, N)
+    A = _blend(body_arrays.weights, G)  # (V, 3, 3, N)
+    b = _blend(body_arrays.weights, t)  # (V, 3, N)
     rest = shape.rest
-    if mesh.posedirs.shape[-1]:
-        rest = rest + jnp.einsum("vcp,pn->vcn", mesh.posedirs, pose)
+    if body_arrays.posedirs.shape[-1]:
+        rest = rest + jnp.einsum("vcp,pn->vcn", body_arrays.posedirs, pose)
     xhat = _matvec(A, rest) + b
     n = _matvec(A, shape.normals)
     n = n * jax.lax.rsqrt(jnp.maximum(_dot(n, n), 1e-12))
     # Inertial forcing: minus the second derivative of the smoothed skinned positions, exact in v_i.
-    a_now = -(_matvec(_blend(mesh.weights, Ga), shape.rest) + _blend(mesh.weights, ta))
+    a_now = -(_matvec(_blend(body_arrays.weights, Ga), shape.rest) + _blend(body_arrays.weights, ta))
     if cfg.gravity:
         g = jnp.asarray(GRAVITY, jnp.float32)[None, :, None]
         a_now = a_now + g - _matvec(A, jnp.broadcast_to(g, a_now.shape))
@@ -395,7 +396,7 @@ def _frame(cfg: SimConfig, mesh: Mesh, shape: Shape, state: State, inputs):
     umax = shape.umax * cond
     kc = shape.coupling
     inv_denom = 1.0 / (1.0 + h * (shape.damping + cfg.neighbour_damping))
-    lap_w, avg_w, nb = shape.lap_w, shape.avg_w, mesh.nb  # (V, D, N), (V, D, N), (V, D)
+    lap_w, avg_w, nb = shape.lap_w, shape.avg_w, body_arrays.nb  # (V, D, N), (V, D, N), (V, D)
     lap_sum = shape.lap_sum
     gt = cfg.tangential_ratio if cfg.anisotropy else 1.0
     cc = cfg.neighbour_damping
@@ -440,7 +441,7 @@ def _frame(cfg: SimConfig, mesh: Mesh, shape: Shape, state: State, inputs):
         return jnp.stack([y0, y1, y2, v0, v1, v2], axis=1)
 
     # A loop (not unrolled): its carry is materialised once per substep. Unrolled, XLA fused each state
-    # component into all of its consumers and recomputed the substep chain several times (measured 3x).
+    # component into all of its consumers and recomputed the substep chain several times.
     uv = jax.lax.fori_loop(0, S, substep, jnp.concatenate([state.u, state.v], axis=1))
     u, v = uv[:, :3], uv[:, 3:]
     u0, u1, u2, v0, v1, v2 = (uv[:, c] for c in range(6))
@@ -471,13 +472,13 @@ def _frame(cfg: SimConfig, mesh: Mesh, shape: Shape, state: State, inputs):
     return new_state, (x, delta)
 
 
-def _scan_chunk(cfg: SimConfig, mesh: Mesh, shape: Shape, state: State, inputs):
+def _scan_chunk(cfg: SimConfig, body_arrays: BodyArrays, shape: Shape, state: State, inputs):
     """lax.scan of `_frame` over one chunk: inputs with a leading frame axis; outputs (C, V, 3, N)."""
-    return jax.lax.scan(lambda st, x: _frame(cfg, mesh, shape, st, x), state, inputs)
+    return jax.lax.scan(lambda st, x: _frame(cfg, body_arrays, shape, st, x), state, inputs)
 
 
-def _start_state(cfg: SimConfig, mesh: Mesh, shape: Shape, Ga0, ta0) -> State:
-    a0 = -(_matvec(_blend(mesh.weights, Ga0), shape.rest) + _blend(mesh.weights, ta0))
+def _start_state(cfg: SimConfig, body_arrays: BodyArrays, shape: Shape, Ga0, ta0) -> State:
+    a0 = -(_matvec(_blend(body_arrays.weights, Ga0), shape.rest) + _blend(body_arrays.weights, ta0))
     v_, _, n_ = shape.rest.shape
     z = jnp.zeros((v_, 3, n_), jnp.float32)
     zi = jnp.zeros((n_,), jnp.int32)
@@ -509,17 +510,17 @@ def _specs(tree):
     return jax.tree_util.tree_map(_seq_spec, tree)
 
 
-def _initial_state_sharded(cfg: SimConfig, dev_mesh, mesh: Mesh, shape: Shape, Ga0, ta0) -> State:
-    state = jax.eval_shape(functools.partial(_start_state, cfg), mesh, shape, Ga0, ta0)
+def _initial_state_sharded(cfg: SimConfig, dev_mesh, body_arrays: BodyArrays, shape: Shape, Ga0, ta0) -> State:
+    state = jax.eval_shape(functools.partial(_start_state, cfg), body_arrays, shape, Ga0, ta0)
     fn = _on_mesh(_start_state, cfg, dev_mesh, (P(), _specs(shape), _seq_spec(Ga0), _seq_spec(ta0)), _specs(state))
-    return fn(mesh, shape, Ga0, ta0)
+    return fn(body_arrays, shape, Ga0, ta0)
 
 
-def _run_chunk_sharded(cfg: SimConfig, dev_mesh, mesh: Mesh, shape: Shape, state: State, inputs):
+def _run_chunk_sharded(cfg: SimConfig, dev_mesh, body_arrays: BodyArrays, shape: Shape, state: State, inputs):
     out_specs = (_specs(state), (P(None, None, None, AXIS),) * 2)  # (x, delta) (C, V, 3, N)
     fn = _on_mesh(_scan_chunk, cfg, dev_mesh, (P(), _specs(shape), _specs(state), _specs(inputs)), out_specs,
                   donate=(2,))
-    return fn(mesh, shape, state, inputs)
+    return fn(body_arrays, shape, state, inputs)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -576,8 +577,8 @@ class Simulator:
         self.devices = devices if is_sharded(devices) else None
         n_dev = 1 if self.devices is None else self.devices.size
         self.batch = -(-int(batch) // n_dev) * n_dev
-        self.mesh = mesh_arrays(body)
-        self._replicated = None  # self.mesh on every device of `devices`, made on first use
+        self.body_arrays = make_body_arrays(body)
+        self._replicated = None  # self.body_arrays on every device of `devices`, made on first use
         self._regions = regions
         self._stats = None
 
@@ -595,14 +596,14 @@ class Simulator:
 
     def shape(self, beta, params: TissueParams | None = None) -> Shape:
         params = self.tissue(beta) if params is None else params
-        return shape_arrays(self.body, beta, params, self.mesh, self.config)
+        return shape_arrays(self.body, beta, params, self.body_arrays, self.config)
 
     def check_stability(self, shape: Shape, name: str = "") -> None:
         """Raise NumericalError when the configured substeps cannot be stable for this shape."""
-        rate = stiffest_rate(shape, self.mesh, self.config)
+        rate = stiffest_rate(shape, self.config)
         limit = 1.9 * self.config.fps * self.config.substeps
         if rate > limit:
-            need = choose_substeps([shape], self.mesh, self.config)
+            need = choose_substeps([shape], self.config)
             raise NumericalError(f"{name or 'sequence'}: substeps = {self.config.substeps} is unstable for its stiffest "
                                  f"vertex ({rate:.0f} rad/s > {limit:.0f}); use substeps >= {need}")
 
@@ -648,16 +649,16 @@ class Simulator:
         inputs = [np.stack([p[k] for p in pads], axis=-1) for k in range(5)]  # (T_pad, ..., N)
         Ga0, ta0 = (self._put(np.stack([getattr(m, f)[0] for m in motions], -1)) for f in ("Ga", "ta"))
         if self.devices is None:
-            state = _initial_state(cfg, self.mesh, shape, Ga0, ta0)
+            state = _initial_state(cfg, self.body_arrays, shape, Ga0, ta0)
         else:
-            state = _initial_state_sharded(cfg, self.devices, self._mesh_on_devices(), shape, Ga0, ta0)
+            state = _initial_state_sharded(cfg, self.devices, self._body_arrays_on_devices(), shape, Ga0, ta0)
         burn = cfg.burn_in
         for k0 in range(0, t_pad, c):
             chunk_in = tuple(self._put(x[k0:k0 + c]) for x in inputs)
             if self.devices is None:
-                state, (x, delta) = _run_chunk(cfg, self.mesh, shape, state, chunk_in)
+                state, (x, delta) = _run_chunk(cfg, self.body_arrays, shape, state, chunk_in)
             else:
-                state, (x, delta) = _run_chunk_sharded(cfg, self.devices, self._mesh_on_devices(), shape, state,
+                state, (x, delta) = _run_chunk_sharded(cfg, self.devices, self._body_arrays_on_devices(), shape, state,
                                                        chunk_in)
             bad = np.asarray(state.bad_frame)[:n_real]
             if (bad >= 0).any():
@@ -694,24 +695,28 @@ class Simulator:
             return jnp.asarray(x)
         return jax.device_put(x, NamedSharding(self.devices, _seq_spec(x)))
 
-    def _mesh_on_devices(self) -> Mesh:
-        """The body's arrays copied to every device of the mesh once (not re-sent with each chunk)."""
+    def _body_arrays_on_devices(self) -> BodyArrays:
+        """The body arrays copied to every device of the device mesh once (not re-sent with each chunk)."""
         if self._replicated is None:
-            self._replicated = jax.device_put(self.mesh, NamedSharding(self.devices, P()))
+            self._replicated = jax.device_put(self.body_arrays, NamedSharding(self.devices, P()))
         return self._replicated
 
-    def simulate_one(self, job: Job) -> SimResult:
-        """One sequence, whole arrays in memory (tests, small runs)."""
-        vs, ds, stats = [], [], {}
-        for ev in self.stream([job]):
+    def simulate_many(self, jobs: Sequence[Job]) -> list[SimResult]:
+        """Several sequences, whole arrays in memory, in the order of `jobs` (tests, checks, small runs)."""
+        vs, ds, stats = [[] for _ in jobs], [[] for _ in jobs], [{} for _ in jobs]
+        for ev in self.stream(jobs):
             if isinstance(ev, Chunk):
-                vs.append(ev.vertices)
-                ds.append(ev.offsets)
+                vs[ev.job].append(ev.vertices)
+                ds[ev.job].append(ev.offsets)
             else:
-                stats = ev.stats
+                stats[ev.job] = ev.stats
         V = self.body.num_vertices
         cat = lambda a: np.concatenate(a) if a else np.zeros((0, V, 3), np.float32)
-        return SimResult(cat(vs), cat(ds), stats)
+        return [SimResult(cat(v), cat(d), st) for v, d, st in zip(vs, ds, stats)]
+
+    def simulate_one(self, job: Job) -> SimResult:
+        """One sequence, whole arrays in memory."""
+        return self.simulate_many([job])[0]
 
 
 class SimResult(NamedTuple):
