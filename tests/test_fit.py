@@ -6,9 +6,10 @@ import pytest
 
 from jsoft import body as jb
 from jsoft import fit
-from jsoft.body.rotations import aa_to_matrix, matrix_to_aa
+from jsoft.body.rotations import aa_to_matrix, geodesic_angle, matrix_to_aa
 from jsoft.body.toy import toy_body
 from jsoft.errors import InputError
+from jsoft.fit import rig as fit_rig
 
 T = 8  # every test uses this many frames and one chunk (retries too), so the compiled solves are shared
 OPT = fit.FitOptions(chunk=T)
@@ -25,7 +26,7 @@ def seq(body):
 
 
 def _angle_deg(theta_a, theta_b):
-    return np.degrees(np.asarray(fit.geodesic(aa_to_matrix(jnp.asarray(theta_a)), aa_to_matrix(jnp.asarray(theta_b)))))
+    return np.degrees(np.asarray(geodesic_angle(aa_to_matrix(jnp.asarray(theta_a)), aa_to_matrix(jnp.asarray(theta_b)))))
 
 
 def test_recovers_known_shape_and_pose(body, seq):
@@ -94,12 +95,12 @@ def test_analytic_pose_jacobian_matches_autodiff(body):
     rng = np.random.default_rng(4)
     k = body.num_joints
     rig = fit.make_rig(body, fit.select_vertices(body, 100))
-    rest, joints = fit._rest(rig, jnp.asarray(rng.normal(size=body.num_betas), jnp.float32))
+    rest, joints = fit_rig.rest_pose(rig, jnp.asarray(rng.normal(size=body.num_betas), jnp.float32))
     rot0 = aa_to_matrix(jnp.asarray(rng.normal(size=(k, 3)) * 0.7, jnp.float32))
     y = (jnp.asarray(rng.normal(size=(k, 3)) * 200, jnp.float32), jnp.asarray(rng.normal(size=3) * 20, jnp.float32))
     args = (rig, rest, joints, rot0, jnp.zeros(3), jnp.zeros(rest.shape), 1.0)
-    got = jax.jit(jax.jacfwd(lambda y: fit._pose_residual(y, args)[0]))(y)
-    want = jax.jit(jax.jacfwd(lambda y: fit._pose_residual_autodiff(y, args)[0]))(y)
+    got = jax.jit(jax.jacfwd(lambda y: fit_rig.pose_residual(y, args)[0]))(y)
+    want = jax.jit(jax.jacfwd(lambda y: fit_rig.pose_residual_autodiff(y, args)[0]))(y)
     for g, w in zip(got, want):
         np.testing.assert_allclose(np.asarray(g), np.asarray(w), atol=2e-3 * float(jnp.abs(w).max()))
 

@@ -1,5 +1,6 @@
 """The fit stage on a tiny Dyna-layout file: per-sequence files, summary and metrics, resume, errors."""
 import json
+import re
 
 import pytest
 import yaml
@@ -41,8 +42,9 @@ def test_fit_stage_writes_fits_and_resumes(setup, capsys):
         assert key in metrics
     assert metrics["failed_frames"] == 0 and metrics["frames"] == 2 * T
     assert json.loads((run / "fit" / "summary.json").read_text())["sequences"] == 2
+    # Not a terminal (captured): whole progress lines on stderr instead of a live bar, the last at the end.
+    assert re.search(rf"^fit: .*\b{2 * T}/{2 * T}\b", capsys.readouterr().err, re.M)
     # A rerun reuses both fits; after one is lost, only that one is redone.
-    capsys.readouterr()
     assert main(argv) == 0
     assert "2 of 2 sequences already fitted" in capsys.readouterr().out
     (run / "fit" / "s1_move.npz").unlink()

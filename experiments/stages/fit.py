@@ -18,17 +18,17 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
 
 from jsoft.fit import FitOptions
 
-# The library's defaults, except two measured on simulated data (120 running frames, 9 mm mean offsets):
-# shape from 8 frames instead of the first alone (beta error 0.26 -> 0.22) and soft-tissue vertices
-# weighted 0.1 in the solves (offset error 8.5 -> 4.8 mm, absorbed fraction 0.58 -> 0.27).
+# The library's defaults (jsoft.fit.FitOptions) except shape_frames; why shape_frames and soft_weight have
+# these values: docs/measurements/fit.md.
 DEFAULTS = {"fit": {**{f.name: f.default for f in dataclasses.fields(FitOptions)},
-                    "shape_frames": 8,
+                    "shape_frames": 8,  # frames (first, then evenly spread) that fix beta
                     "soft_weight": 0.1,  # solve weight of soft-tissue vertices (1 = plain Eq. 4)
                     "data": None,  # a Dyna-layout .h5 (or folder) to fit instead of the run's data/dyna.h5
                     "noise_mm": 1.0,  # also fit noisy copies of a few sequences (accuracy under noise)
@@ -49,8 +49,6 @@ def check_config(cfg: dict) -> str | None:
         return f"'fit.soft_weight' = {f['soft_weight']} (expected 0 < soft_weight <= 1)"
     if f["noise_mm"] < 0 or f["noise_sequences"] < 0:
         return "'fit.noise_mm' and 'fit.noise_sequences' must be >= 0"
-    if f["pose_vertices"] < 0 or f["atol"] <= 0 or f["rtol"] < 0:
-        return "'fit.pose_vertices' >= 0, 'fit.atol' > 0 and 'fit.rtol' >= 0 expected"
     return None
 
 
@@ -78,35 +76,36 @@ def _fingerprint(f: dict, body) -> str:
                        "vertices": body.num_vertices}, sort_keys=True)
 
 
-def _result_from_store(stored: dict, options: FitOptions):
-    from jsoft import fit as fitlib
+def _write(run_dir, name: str, res, seconds: float, fingerprint: str) -> None:
+    """Store one sequence's fit with what a resume and the summary need."""
+    from jsoft.data.store import write_fit
 
-    n = len(stored["theta"])
-    get = stored.get
-    return fitlib.FitResult(
-        beta=stored["beta"], theta=stored["theta"], trans=stored["trans"], offsets=stored["offsets"],
-        residual_mm=get("residual_mm", np.full(n, np.nan, np.float32)),
-        status=get("status", np.zeros(n, np.int32)).astype(np.int32), steps=get("steps", np.zeros(n, np.int32)),
-        retried=get("retried", np.zeros(n, bool)).astype(bool), flagged=stored["flagged"].astype(bool),
-        shape_steps=int(get("shape_steps", 0)), shape_status=int(get("shape_status", 0)), timing={}, options=options)
+    write_fit(run_dir, name, {**res.arrays(), "shape_steps": np.asarray(res.shape_steps),
+                              "shape_status": np.asarray(res.shape_status), "timing_s": np.asarray(seconds),
+                              "fingerprint": np.asarray(fingerprint)})
+
+
+def _progress(total: int):
+    """A live bar on a terminal; in a log file a whole line every 30 s (jsoft.train's)."""
+    if sys.stderr.isatty():
+        from tqdm import tqdm
+
+        return tqdm(total=total, desc="fit", unit="frame")
+    from jsoft.train import _LogLines
+
+    return _LogLines(total, 0, "fit")
 
 
 def run(args: argparse.Namespace) -> int:
     import jax
-    from tqdm import tqdm
 
-    from experiments.common import (
-        Timer,
-        load_body,
-        require,
-        setup,
-        update_metrics,
-        write_text,
-    )
+    from experiments.common import Timer, load_body, require, setup, update_metrics
     from jsoft import distributed
     from jsoft import fit as fitlib
     from jsoft.data.dyna import DynaFile
-    from jsoft.data.store import fit_path, read_fit, read_truth, write_fit
+    from jsoft.data.store import fit_path, read_fit, read_truth
+    from jsoft.errors import InputError
+    from jsoft.files import write_json
 
     cfg, run_dir = setup(args, "fit")
     f = cfg["fit"]
@@ -126,8 +125,6 @@ def run(args: argparse.Namespace) -> int:
     with DynaFile(h5) as dyna:
         names = dyna.names
         if dyna.num_vertices and dyna.num_vertices != body.num_vertices:  # else fit_sequence checks each one
-            from jsoft.errors import InputError
-
             raise InputError(h5, f"its meshes have {dyna.num_vertices} vertices but the body has {body.num_vertices}",
                              "meshes registered to the run's body (set `body:` to the model they were made with)")
 
@@ -145,10 +142,12 @@ def run(args: argparse.Namespace) -> int:
             if shared is None:
                 return 0  # not process 0: its sequences are on disk, process 0 scores and summarises
         todo = [] if parallel else [n for n in names if not done(n)]
-        total = sum(dyna.num_frames(n) for n in todo)
         if len(todo) < len(names) and not parallel:
             print(f"fit: {len(names) - len(todo)} of {len(names)} sequences already fitted with these options")
-        with tqdm(total=total, desc="fit", unit="frame", disable=None) as bar:
+        # Progress over every sequence's frames: a fitted one advances as it is fitted, a stored one
+        # when it has been scored (scoring a whole stored run takes a while too).
+        bar = _progress(sum(dyna.num_frames(n) for n in names))
+        try:
             for name in names:
                 if name in todo:
                     meshes = dyna.read(name)
@@ -156,11 +155,8 @@ def run(args: argparse.Namespace) -> int:
                         res = fitlib.fit_sequence(body, meshes, options=options, rig=rig, vertices=vertices,
                                                   name=f"{h5}:{name}", progress=bar.update)
                     times.append((len(meshes), t.s))
-                    write_fit(run_dir, name, {**res.arrays(), "shape_steps": np.asarray(res.shape_steps),
-                                              "shape_status": np.asarray(res.shape_status),
-                                              "timing_s": np.asarray(t.s), "fingerprint": np.asarray(fingerprint)})
-                stored = read_fit(run_dir, name)
-                res = _result_from_store(stored, options)
+                    _write(run_dir, name, res, t.s, fingerprint)
+                res = fitlib.FitResult.from_arrays(read_fit(run_dir, name), options)
                 ok = ~res.flagged
                 row = {"name": name, "frames": len(res.theta), "failed_frames": res.failed_frames,
                        "max_steps_frames": int((res.status == fitlib.MAX_STEPS).sum()),
@@ -171,6 +167,10 @@ def run(args: argparse.Namespace) -> int:
                     row.update({k: v for k, v in acc.items() if k != "regions"})
                     row["regions"] = acc.get("regions")
                 rows.append(row)
+                if name not in todo:
+                    bar.update(len(res.theta))
+        finally:
+            bar.close()
         noisy = []
         if has_truth and f["noise_mm"] > 0:
             rng = np.random.default_rng(cfg["seed"])
@@ -180,6 +180,19 @@ def run(args: argparse.Namespace) -> int:
                 res = fitlib.fit_sequence(body, meshes, options=options, rig=rig, vertices=vertices, name=name)
                 acc = fitlib.evaluate(body, res, read_truth(run_dir, name), span_frames=0)
                 noisy.append({"name": name, **{k: v for k, v in acc.items() if k != "regions"}})
+    summary = _summary(rows, noisy, times, shared, f)
+    (run_dir / "fit").mkdir(exist_ok=True)
+    write_json(run_dir / "fit" / "summary.json", summary)
+    update_metrics(run_dir, "fit", {k: v for k, v in summary.items() if k not in ("per_sequence", "regions")})
+    fmt = lambda v: "n/a" if v is None else f"{v:.2f}"
+    print(f"fit: {summary['frames']} frames, residual {fmt(summary['residual_mm_mean'])} mm, offset error "
+          f"{fmt(summary['offset_error_mm_mean'])} mm (offsets {fmt(summary['offset_true_mm_mean'])} mm), "
+          f"{summary['failed_frames']} flagged, {fmt(summary['frames_per_s'])} frames/s")
+    return 0
+
+
+def _summary(rows: list[dict], noisy: list[dict], times: list, shared: dict | None, f: dict) -> dict:
+    """fit/summary.json: totals and means over the sequences' rows, per-region means, the noisy fits."""
     regions = {}
     for r in rows:
         for reg, v in (r.get("regions") or {}).items():
@@ -187,7 +200,7 @@ def run(args: argparse.Namespace) -> int:
             acc["offset_true_mm"].append(v["offset_true_mm"])
             acc["offset_error_mm"].append(v["offset_error_mm"])
     regions = {k: {kk: float(np.mean(vv)) for kk, vv in v.items()} for k, v in regions.items()}
-    summary = {
+    return {
         "sequences": len(rows), "frames": int(sum(r["frames"] for r in rows)),
         "failed_frames": int(sum(r["failed_frames"] for r in rows)),
         "max_steps_frames": int(sum(r["max_steps_frames"] for r in rows)),
@@ -214,14 +227,6 @@ def run(args: argparse.Namespace) -> int:
         "regions": regions,
         "per_sequence": [{k: v for k, v in r.items() if k != "regions"} for r in rows],
     }
-    (run_dir / "fit").mkdir(exist_ok=True)
-    write_text(run_dir / "fit" / "summary.json", json.dumps(summary, indent=2))
-    update_metrics(run_dir, "fit", {k: v for k, v in summary.items() if k not in ("per_sequence", "regions")})
-    fmt = lambda v: "n/a" if v is None else f"{v:.2f}"
-    print(f"fit: {summary['frames']} frames, residual {fmt(summary['residual_mm_mean'])} mm, offset error "
-          f"{fmt(summary['offset_error_mm_mean'])} mm (offsets {fmt(summary['offset_true_mm_mean'])} mm), "
-          f"{summary['failed_frames']} flagged, {fmt(summary['frames_per_s'])} frames/s")
-    return 0
 
 
 def _fit_shard(run_dir, dyna, h5, body, names, options, rig, vertices, fingerprint, mesh) -> dict | None:
@@ -235,12 +240,10 @@ def _fit_shard(run_dir, dyna, h5, body, names, options, rig, vertices, fingerpri
     import time
 
     import jax
-    from tqdm import tqdm
 
     from jsoft import distributed
     from jsoft import fit as fitlib
-    from jsoft.data.store import write_fit
-    from jsoft.files import write_text
+    from jsoft.files import write_json
 
     devices = distributed.local_devices(mesh)
     lock = threading.Lock()  # h5py reads and the progress bar, from the device threads
@@ -251,24 +254,25 @@ def _fit_shard(run_dir, dyna, h5, body, names, options, rig, vertices, fingerpri
             return dyna.read(name)
 
     def written(i, res, seconds):
-        write_fit(run_dir, names[i], {**res.arrays(), "shape_steps": np.asarray(res.shape_steps),
-                                      "shape_status": np.asarray(res.shape_status), "timing_s": np.asarray(seconds),
-                                      "fingerprint": np.asarray(fingerprint)})
+        _write(run_dir, names[i], res, seconds, fingerprint)
         per_device[i % len(devices)].append((len(res.theta), seconds))
 
-    t0 = time.perf_counter()
-    with tqdm(total=sum(dyna.num_frames(n) for n in names), desc="fit", unit="frame", disable=None) as bar:
-        def progress(n):
-            with lock:
-                bar.update(n)
+    def progress(n):
+        with lock:
+            bar.update(n)
 
+    t0 = time.perf_counter()
+    bar = _progress(sum(dyna.num_frames(n) for n in names))
+    try:
         fitlib.fit_sequences(body, [lambda n=n: load(n) for n in names], devices=devices, rig=rig,
                              vertices=vertices, options=options, names=[f"{h5}:{n}" for n in names],
                              on_done=written, progress=progress)
+    finally:
+        bar.close()
     mine = {"device_times": per_device, "wall_s": time.perf_counter() - t0}
     (run_dir / "fit").mkdir(exist_ok=True)
     if jax.process_count() > 1:
-        write_text(run_dir / "fit" / f"process_{jax.process_index()}.json", json.dumps(mine))
+        write_json(run_dir / "fit" / f"process_{jax.process_index()}.json", mine, indent=None)
     distributed.barrier("jsoft.fit:fitted")
     if not distributed.is_main():
         return None
