@@ -37,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
         config = config._replace(sections=sections)
     if args.no_flags:
         config = config._replace(flags=False)
-    results = bench.run_suite(args.run, config)
+    results = bench.run_suite(args.run, config, progress=lambda msg: print(msg, flush=True))  # also in a log
     json_path, md_path = bench.write_results(results, args.out)
     print()
     print(bench.markdown_table(results))

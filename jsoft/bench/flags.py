@@ -43,7 +43,7 @@ def bench_flags(params: dict, flag_sets: dict[str, dict] | None = None, *, round
     flag_sets = FLAG_SETS if flag_sets is None else flag_sets
     theta, trans, beta, gamma = frame_inputs(params, None)
     carry = jsoft.stream_init(params)
-    z = jnp.zeros((soft_ae.latent_dim(params["soft_ae"]),), jnp.float32)
+    z = jnp.zeros((soft_ae.latent_size(params["soft_ae"]),), jnp.float32)
     p16 = jsoft.for_inference(raw, jnp.bfloat16)
     t_len = max(1, FRAMES_PER_CALL // avatars)
     _, _, beta_n, _ = frame_inputs(params, avatars, seed=avatars)

@@ -18,7 +18,7 @@ import numpy as np
 
 import jsoft
 from jsoft.bench.machine import peak_rss_mb
-from jsoft.bench.model import frame_inputs
+from jsoft.bench.model import decoder_last_layer, frame_inputs
 from jsoft.bench.targets import PAPER_MS, TARGETS, target
 from jsoft.bench.timing import blocking, compile_fn, interleaved, streaming, time_with_faults
 from jsoft.models import pose_ae, regressor, soft_ae
@@ -148,7 +148,7 @@ def bench_inference(params: dict, *, rounds: int = 30, avatars=(1, 16, 256), fra
     out["batched"] = detail
 
     # Limits: what bounds the one-avatar frame and the decoder.
-    w = sp["decoder"]["folded"]
+    w = decoder_last_layer(params)
     p_dim, d_out = int(w.shape[0]), int(w.shape[1])
     mv = interleaved({"matvec": blocking(jax.jit(lambda y, w: y @ w), jnp.ones((p_dim,)), w)}, rounds=rounds)["matvec"]
     mv_flops, mv_bytes = 2.0 * p_dim * d_out, 4.0 * (p_dim * d_out + p_dim + d_out)
@@ -163,16 +163,18 @@ def bench_inference(params: dict, *, rounds: int = 30, avatars=(1, 16, 256), fra
     large = time_with_faults(jax.jit(jsoft.apply), params, g_big, b_big, repeats=3)
     large.update({"avatars": big_n, "T": large_t, "output_mb": big_n * large_t * d_out * 4 / 1e6,
                   "frames_per_s": big_n * large_t * 1e3 / large["wall_ms"]})
-    used = [params["pose_ae"]["pose_norm"], params["pose_ae"]["e_pose"], params["regressor"], sp["norm"], sp["decoder"]]
-    frame_mb = sum(np.size(x) * np.dtype(x.dtype).itemsize for x in jax.tree_util.tree_leaves(used)) / 1e6
+    # What the compiled frame reads per call: jit drops unused arguments, so XLA's argument buffers are the
+    # weights the frame uses (pose encoder, regressor, decoder), the carry and the frame's inputs.
+    frame_mb = frame_xla.get("argument_mb", float("nan"))
     out["limits"] = {
         "dispatch_floor_ms": t["empty_call"]["median_ms"],
         "param_tree_argument_ms": t["param_tree_call"]["median_ms"] - t["empty_call"]["median_ms"],
         "param_leaves": len(jax.tree_util.tree_leaves(params)),
         "frame_weights": {"mb": frame_mb, "gb_per_s": frame_mb / whole["median_ms"],
                           "gb_per_s_best": frame_mb / whole["min_ms"],
-                          "note": "weights one whole frame reads (pose encoder, regressor, decoder), each once: "
-                                  "one avatar streams them all from cache or memory every frame"},
+                          "note": "XLA's argument buffers of the compiled whole frame (the weights it uses, the "
+                                  "carry, the frame's inputs): one avatar streams them all from cache or memory "
+                                  "every frame"},
         "decoder_matvec": {"shape": [p_dim, d_out], "ms": mv["median_ms"], "min_ms": mv["min_ms"], "flops": mv_flops,
                            "bytes": mv_bytes, "gflop_per_s": mv_flops / mv["median_ms"] / 1e6,
                            "gb_per_s": mv_bytes / mv["median_ms"] / 1e6, "gb_per_s_best": mv_bytes / mv["min_ms"] / 1e6,

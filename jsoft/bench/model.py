@@ -106,26 +106,33 @@ def load_model(run: str | os.PathLike | None, body, sizes: ModelSizes = ModelSiz
 
 def model_summary(params: dict) -> dict:
     """Sizes that set the cost: parameter counts per network and the decoder's last layer."""
-    from jsoft import nn
-    from jsoft.models import regressor, soft_ae
+    from jsoft.models import pose_ae, regressor, soft_ae
 
     count = {k: int(sum(np.size(x) for x in jax.tree_util.tree_leaves(v))) for k, v in params.items()}
-    w = params["soft_ae"]["decoder"]["pca"]["w"]
     weights = {k: int(sum(np.size(x) * np.dtype(x.dtype).itemsize for x in jax.tree_util.tree_leaves(v)))
                for k, v in params.items()}
+    shape = [int(s) for s in decoder_last_layer(params).shape]
     return {"params": count, "param_bytes": weights, "vertices": soft_ae.num_vertices(params["soft_ae"]),
-            "soft_latent": soft_ae.latent_dim(params["soft_ae"]), "gru_hidden": nn.gru_hidden_size(params["regressor"]["gru"]),
-            "ar_order": regressor.ar_order(params["regressor"]),
-            "pose_latent": int(params["pose_ae"]["e_pose"]["out"]["w"].shape[1]) if "pose_ae" in params else None,
-            "gamma_dim": int(params["regressor"]["norm"]["gamma"]["mean"].shape[0]),
-            "decoder_last_layer": {"shape": [int(s) for s in w.shape], "mb_float32": w.size * 4 / 1e6}}
+            "soft_latent": soft_ae.latent_size(params["soft_ae"]),
+            "state_size": regressor.state_size(params["regressor"]), "ar_order": regressor.ar_order(params["regressor"]),
+            "pose_latent": pose_ae.latent_size(params["pose_ae"]) if "pose_ae" in params else None,
+            "gamma_dim": regressor.gamma_size(params["regressor"]),
+            "decoder_last_layer": {"shape": shape, "mb_float32": shape[0] * shape[1] * 4 / 1e6}}
+
+
+def decoder_last_layer(params: dict):
+    """The weight of the soft-tissue decoder's one big matmul: (P, 3V), or (P + 1, 3V) folded for inference."""
+    dec = params["soft_ae"]["decoder"]  # no soft_ae accessor for it yet
+    return dec["folded"] if "folded" in dec else dec["pca"]["w"]
 
 
 def frame_inputs(params: dict, n: int | None, seed: int = 0):
     """theta_t, trans_t, beta, gamma_t for n avatars (None = one, unbatched)."""
-    k = (params["pose_ae"]["pose_norm"]["mean"].shape[0]) // 9 + 1
-    b = params["regressor"]["norm"]["beta"]["mean"].shape[0]
-    d = params["regressor"]["norm"]["gamma"]["mean"].shape[0]
+    from jsoft.models import pose_ae, regressor
+
+    k = pose_ae.num_joints(params["pose_ae"])
+    b = regressor.num_betas(params["regressor"])
+    d = regressor.gamma_size(params["regressor"])
     rng = np.random.default_rng(seed)
     shape = () if n is None else (n,)
     theta = jnp.asarray(0.3 * rng.normal(size=shape + (k, 3)), jnp.float32)

@@ -5,6 +5,7 @@ import time
 from collections.abc import Callable
 from functools import partial
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -51,40 +52,34 @@ def bench_train(params: dict, body, *, steps: int = 8, ae_batch: int = 256, pose
 
     rng = np.random.default_rng(0)
     s = model_summary(params)
-    v, b = s["vertices"], int(params["regressor"]["norm"]["beta"]["mean"].shape[0])
+    v, b = s["vertices"], regressor.num_betas(params["regressor"])
     out = {}
     if "ae" in stages:
-        sp = params["soft_ae"]
-        cfg = soft_ae.SoftAEConfig(latent=s["soft_latent"], pca_dim=int(sp["norm"]["scale"].shape[0]),
-                                   hidden=int(next(iter(sp["decoder"]["res"].values()))["dense1"]["w"].shape[1])
-                                   if sp["decoder"]["res"] else 1,
-                                   units=len(sp["decoder"]["res"]))
-        loss = partial(soft_ae.loss, config=cfg, faces=jnp.asarray(body.faces))
+        # The loss reads only the training settings (dropout, lambda_norm, train_pca), not the sizes.
+        loss = partial(soft_ae.loss, config=soft_ae.SoftAEConfig(), faces=jnp.asarray(body.faces))
         rest = jnp.asarray(body.template)[None] + 0.01 * jnp.asarray(rng.normal(size=(ae_batch, 1, 3)), jnp.float32)
         batch = {"delta": 0.01 * jnp.asarray(rng.normal(size=(ae_batch, v, 3)), jnp.float32), "rest": rest}
-        out["ae"] = _time_fit(loss, sp, batch, ae_batch, steps, "bench ae")
+        out["ae"] = _time_fit(loss, params["soft_ae"], batch, ae_batch, steps, "bench ae")
         progress(f"  ae: {out['ae']['steps_per_s']:.2f} steps/s ({out['ae']['samples_per_s']:,.0f} samples/s), "
                  f"compile {out['ae']['compile_s']:.1f} s")
     if "pose" in stages and "pose_ae" in params:
         pp = params["pose_ae"]
-        cfg = pose_ae.PoseAEConfig(latent=s["pose_latent"], hidden=int(pp["e_pose"]["inp"]["w"].shape[1]),
-                                   residual_units=len(pp["e_pose"]["res"]),
-                                   mesh_pcs=int(pp["mesh_basis"]["basis"].shape[1]))
-        feat_dim = pp["pose_norm"]["mean"].shape[0]
+        # Sizes of the loss's inputs from the model's own functions (shapes only, nothing computed).
+        theta = jax.ShapeDtypeStruct((pose_ae.num_joints(pp), 3), jnp.float32)
+        feat_dim = jax.eval_shape(pose_ae.pose_input, theta).shape[-1]
+        coef_dim = jax.eval_shape(partial(pose_ae.decode_coef, pp), jnp.zeros(pose_ae.latent_size(pp))).shape[-1]
         batch = {"feat": jnp.asarray(0.1 * rng.normal(size=(pose_batch, feat_dim)), jnp.float32),
-                 "coef": jnp.asarray(rng.normal(size=(pose_batch, cfg.mesh_pcs)), jnp.float32)}
-        out["pose"] = _time_fit(partial(pose_ae.loss, config=cfg), pp, batch, pose_batch, steps, "bench pose")
+                 "coef": jnp.asarray(rng.normal(size=(pose_batch, coef_dim)), jnp.float32)}
+        out["pose"] = _time_fit(pose_ae.loss, pp, batch, pose_batch, steps, "bench pose")
         progress(f"  pose: {out['pose']['steps_per_s']:.2f} steps/s ({out['pose']['samples_per_s']:,.0f} samples/s), "
                  f"compile {out['pose']['compile_s']:.1f} s")
     if "regress" in stages:
-        rp = params["regressor"]
         d = s["gamma_dim"]
         batch = {"gamma": jnp.asarray(rng.normal(size=(regress_batch, window, d)), jnp.float32),
                  "beta": jnp.asarray(rng.normal(size=(regress_batch, b)), jnp.float32),
                  "z": jnp.asarray(rng.normal(size=(regress_batch, window, s["soft_latent"])), jnp.float32),
                  "mask": jnp.ones((regress_batch, window), jnp.float32)}
-        out["regress"] = _time_fit(partial(regressor.loss, config=regressor.RegressorConfig(hidden=s["gru_hidden"])),
-                                   rp, batch, regress_batch, steps, "bench regress")
+        out["regress"] = _time_fit(regressor.loss, params["regressor"], batch, regress_batch, steps, "bench regress")
         out["regress"]["window"] = window
         out["regress"]["frames_per_s"] = out["regress"]["samples_per_s"] * window
         progress(f"  regress: {out['regress']['steps_per_s']:.2f} steps/s ({out['regress']['samples_per_s']:,.1f} "

@@ -66,8 +66,7 @@ def load_clip(path, body: Body, *, max_frames: int | None = None) -> Clip:
 
 def _frame(params, body, carry, theta_t, trans_t, beta, soft):
     """One model frame: (carry, vertices (V, 3), offset magnitude (V,) metres)."""
-    nb = params["regressor"]["norm"]["beta"]["mean"].shape[-1]  # static: the model's shape size
-    carry, offsets = jsoft.stream_step(params, carry, theta_t, trans_t, beta[:nb], FPS)
+    carry, offsets = jsoft.stream_step(params, carry, theta_t, trans_t, beta, FPS)  # reads its num_betas of beta
     offsets = offsets * soft
     verts = skin(body, beta, theta_t, trans_t, offsets)
     return carry, verts, jnp.linalg.norm(offsets, axis=-1)
@@ -78,13 +77,11 @@ frame_fn = jax.jit(_frame)
 
 def check_model(params, body: Body, where=None) -> None:
     """InputError when the model's decoder does not output this body's vertices or its beta size."""
-    from jsoft.models import soft_ae
-
-    v = soft_ae.num_vertices(params["soft_ae"])
+    v = jsoft.num_vertices(params)
     if v != body.num_vertices:
         raise InputError(where, f"the model outputs {v} vertices but the body has {body.num_vertices}",
                          "the body the model was trained on (the run's config.yaml `body`)")
-    b = int(np.shape(params["regressor"]["norm"]["beta"]["mean"])[-1])
+    b = jsoft.num_betas(params)
     if b > body.num_betas:
         raise InputError(where, f"the model takes {b} shape parameters, the body has {body.num_betas}",
                          "the body the model was trained on")
