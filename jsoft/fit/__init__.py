@@ -27,14 +27,14 @@ Modules, by concern:
   rounding-tolerant trust region and the Kabsch start.
 - `driver`: `FitOptions`, `FitResult`, `fit_sequence` (with its retries) and `fit_sequences` (several
   sequences over several devices).
-- `evaluate`: `synthetic_sequence` of a known truth, `evaluate` against it, `project_out_rig`.
+- `accuracy`: `synthetic_sequence` of a known truth, `evaluate` against it, `project_out_rig`.
 
 Units: bodies and meshes in metres; inside the solver, micrometres (residuals) and milliradians /
 millimetres (unknowns); residuals are reported in mm. What made it fast (~280 ms per frame naive ->
 ~18 ms on the default body, 2 CPU cores) and the measured strategy choice: docs/measurements/fit.md.
 """
 from jsoft.fit.driver import FitOptions, FitResult, check_meshes, fit_sequence, fit_sequences, frame_outputs
-from jsoft.fit.evaluate import evaluate, project_out_rig, regions_by_joint, rig_jacobian, synthetic_sequence
+from jsoft.fit.accuracy import evaluate, project_out_rig, regions_by_joint, rig_jacobian, synthetic_sequence
 from jsoft.fit.rig import Rig, make_rig, select_vertices, soft_weights, subtree_matrix
 from jsoft.fit.solve import CONVERGED, FAILED, MAX_STEPS, kabsch_start, kabsch_starts
 
