@@ -13,8 +13,9 @@ from jsoft.errors import InputError, NumericalError
 from jsoft.sim import Chunk, Job, SimConfig, Simulator
 from jsoft.sim import tissue as TI
 from jsoft.sim.checks import step_motion
+from jsoft.sim.core import run_chunk
 from jsoft.sim.signals import fit_damped_oscillation, peak_decrement
-from jsoft.sim.simulator import _run_chunk, lead_in
+from jsoft.sim.simulator import lead_in
 
 BODY = toy_body()
 V, K, B = BODY.num_vertices, BODY.num_joints, BODY.num_betas
@@ -98,11 +99,11 @@ def test_round_trip_exact_and_finite(sim):
 def test_one_compile_for_all_shapes_and_lengths(sim):
     theta, trans = bounce(90)
     run_all(sim, [Job("a", ZERO, theta, trans)])
-    n = _run_chunk._cache_size()
+    n = run_chunk._cache_size()
     beta = np.array([1.0, -2.0, 0.5, 0.3], np.float32)
     params = TI.tissue(BODY, beta, phi=2.0)[0]
     run_all(sim, [Job("b", beta, theta[:71], trans[:71], params), Job("c", ZERO, theta, trans)])
-    assert _run_chunk._cache_size() == n
+    assert run_chunk._cache_size() == n
 
 
 def test_free_decay_per_region_and_nonlinearity(decay_sim):
