@@ -29,6 +29,7 @@ import pytest
 from test_export import ROOT, cached_model, write_clip, write_run
 
 import jsoft
+from jsoft.bench.demo import benchmark
 from jsoft.body.toy import toy_body
 from jsoft.viz import viewer
 
@@ -57,7 +58,7 @@ def test_player_matches_apply_and_loops(toy_setup):
     player.set_playing(False)
     frames = [player.vertices]
     for _ in range(9):
-        player._advance()
+        player.advance()
         frames.append(player.vertices)
     # The player's frames == jsoft.stream_step from its initial carry over the same frames, then skinning.
     stream = jax.jit(jsoft.stream_step)
@@ -80,7 +81,7 @@ def test_player_matches_apply_and_loops(toy_setup):
     player.set_beta(0, 2.0)
     assert not np.allclose(before, player.vertices)
     for _ in range(clip.num_frames - 9):
-        player._advance()
+        player.advance()
     assert player.t == 0
 
 
@@ -111,7 +112,7 @@ def test_model_evaluation_sustains_60_fps_on_the_default_body():
     params, _ = cached_model("default", pose_latent=10, pose_hidden=256, mesh_pcs=64, soft_latent=50,
                              soft_hidden=256, reg_hidden=256, poses=96)
     theta, trans = (np.asarray(a) for a in _motion(body.num_joints, 120))
-    result = viewer.benchmark(params, body, viewer.Clip("synthetic", theta, trans), frames=300)
+    result = benchmark(params, body, viewer.Clip("synthetic", theta, trans), frames=300)
     print(json.dumps(result))
     assert result["fps_median"] >= 60.0, result
 

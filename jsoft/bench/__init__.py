@@ -9,8 +9,9 @@
 One module per benchmarked thing: `inference` (one streaming avatar split like the paper, variants,
 many avatars, limits), `flags` (XLA CPU option sets), `training`, `body` (skin / unskin), `fit` and
 `sim` (run in a child process with a time limit, `external`), `scaling` (data-parallel paths over
-devices, its own CLI); `timing` (interleaved rounds, thunks, XLA's analysis), `machine`, `model` (the
-timed model), `targets`, `suite` and `report` (bench.json and the Markdown table).
+devices, its own CLI), `demo` (the viewer's frame rate: `python -m experiments.run demo --bench N`);
+beside them `timing` (interleaved rounds, thunks, XLA's analysis), `machine`, `model` (the timed
+model), `targets`, `suite` and `report` (bench.json and the Markdown table).
 
 Everything is timed after compilation. Alternatives that answer one question are timed by
 `timing.interleaved`, so comparisons stay fair while other processes load the machine. The machine is

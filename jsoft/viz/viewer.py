@@ -161,7 +161,8 @@ class Player:
         self.evaluated += 1
         self.carry_after, self.vertices, self.magnitude = carry, verts, mag
 
-    def _advance(self) -> None:
+    def advance(self) -> None:
+        """Evaluate the next frame (frame 0 with the initial carry after the clip's last)."""
         self.t += 1
         if self.t >= self.clip.num_frames:  # loop: a new sequence starts from the initial carry
             self.t = 0
@@ -186,7 +187,7 @@ class Player:
                 self._clock = (now - max_catch_up / FPS, self.t)
                 due = max_catch_up
             for _ in range(due):
-                self._advance()
+                self.advance()
                 if self.t == 0:
                     self._clock = (now, 0)
                     break
@@ -195,22 +196,6 @@ class Player:
     @property
     def model_ms(self) -> float:
         return 1000.0 * float(np.median(self._times)) if self._times else float("nan")
-
-
-def benchmark(params, body: Body, clip: Clip, frames: int = 600, beta=None) -> dict:
-    """Model evaluation rate of one avatar: `frames` calls of the jitted frame function (after one
-    warm-up call), each timed with its result ready. Returns fps from the median and the mean time."""
-    player = Player(params, body, [clip], beta)
-    player.set_playing(False)
-    times = []
-    for _ in range(frames):
-        t0 = time.perf_counter()
-        player._advance()
-        times.append(time.perf_counter() - t0)
-    times = np.asarray(times)
-    return {"frames": int(frames), "vertices": body.num_vertices, "ms_median": 1e3 * float(np.median(times)),
-            "ms_mean": 1e3 * float(times.mean()), "ms_p99": 1e3 * float(np.percentile(times, 99)),
-            "fps_median": float(1.0 / np.median(times)), "fps_mean": float(1.0 / times.mean())}
 
 
 def band_meshes(vertices, faces, magnitude, vmax: float, bands: int = BANDS):
