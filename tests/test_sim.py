@@ -10,7 +10,7 @@ import jsoft.body as jb
 from jsoft.body import hostmath
 from jsoft.body.toy import toy_body
 from jsoft.errors import InputError, NumericalError
-from jsoft.sim import Chunk, Job, SimConfig, Simulator
+from jsoft.sim import Job, SimConfig, Simulator
 from jsoft.sim import tissue as TI
 from jsoft.sim.checks import step_motion
 from jsoft.sim.core import run_chunk
@@ -36,15 +36,7 @@ def decay_sim():  # the step is smoothed only lightly, so the decay after it is 
 
 
 def run_all(sim, jobs):
-    parts = {}
-    for ev in sim.stream(jobs):
-        if isinstance(ev, Chunk):
-            parts.setdefault(ev.job, []).append(ev)
-    out = []
-    for j in range(len(jobs)):
-        cs = sorted(parts[j], key=lambda c: c.start)
-        out.append((np.concatenate([c.vertices for c in cs]), np.concatenate([c.offsets for c in cs])))
-    return out
+    return [(r.vertices, r.offsets) for r in sim.simulate_many(jobs)]
 
 
 def bounce(frames=150, seed=0, amp=1.0):

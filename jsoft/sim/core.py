@@ -4,12 +4,13 @@ lax.scan over a chunk of frames, and the same split over a device mesh (shard_ma
 Layout: everything is vertex-major with the batch of sequences LAST, u (V, 3, N), so that the neighbour
 gathers move contiguous rows of 3N floats; neighbour sums use a padded fixed-degree table. The
 equations, constraints and settings are those of `jsoft.sim.simulator` (its module docstring and
-`SimConfig`); this module holds only what runs under jit.
+`SimConfig`); this module holds only what runs under jit. `cfg` is always a `SimConfig`, a static
+(hashable) argument: changing it recompiles.
 """
 from __future__ import annotations
 
 import functools
-from typing import TYPE_CHECKING, NamedTuple
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -17,9 +18,6 @@ import numpy as np
 from jax.sharding import PartitionSpec as P
 
 from jsoft.distributed import AXIS
-
-if TYPE_CHECKING:
-    from jsoft.sim.simulator import SimConfig
 
 GRAVITY = np.array([0.0, -9.81, 0.0])  # m/s^2, Y up
 
@@ -126,7 +124,7 @@ def _blend(weights, per_joint):
     return out.reshape((weights.shape[0],) + per_joint.shape[1:])
 
 
-def _frame(cfg: SimConfig, body_arrays: BodyArrays, shape: Shape, state: State, inputs):
+def _frame(cfg, body_arrays: BodyArrays, shape: Shape, state: State, inputs):
     """Advance every sequence by one frame (S substeps); returns (state, (x, delta)) with (V, 3, N) outputs.
 
     Inside the substep loop each vector is kept as three (V, N) component arrays: XLA on CPU vectorises
@@ -232,12 +230,12 @@ def _frame(cfg: SimConfig, body_arrays: BodyArrays, shape: Shape, state: State, 
     return new_state, (x, delta)
 
 
-def _scan_chunk(cfg: SimConfig, body_arrays: BodyArrays, shape: Shape, state: State, inputs):
+def _scan_chunk(cfg, body_arrays: BodyArrays, shape: Shape, state: State, inputs):
     """lax.scan of `_frame` over one chunk: inputs with a leading frame axis; outputs (C, V, 3, N)."""
     return jax.lax.scan(lambda st, x: _frame(cfg, body_arrays, shape, st, x), state, inputs)
 
 
-def _start_state(cfg: SimConfig, body_arrays: BodyArrays, shape: Shape, Ga0, ta0) -> State:
+def _start_state(cfg, body_arrays: BodyArrays, shape: Shape, Ga0, ta0) -> State:
     a0 = -(_matvec(_blend(body_arrays.weights, Ga0), shape.rest) + _blend(body_arrays.weights, ta0))
     v_, _, n_ = shape.rest.shape
     z = jnp.zeros((v_, 3, n_), jnp.float32)
@@ -260,7 +258,7 @@ def seq_spec(x) -> P:
 
 
 @functools.lru_cache(maxsize=16)
-def _on_mesh(fn, cfg: SimConfig, mesh, in_specs, out_specs, donate: tuple = ()):
+def _on_mesh(fn, cfg, mesh, in_specs, out_specs, donate: tuple = ()):
     """jit(shard_map(fn(cfg, ...))) for one mesh and one set of specs (compiled once, like the core)."""
     mapped = jax.shard_map(functools.partial(fn, cfg), mesh=mesh, in_specs=in_specs, out_specs=out_specs)
     return jax.jit(mapped, donate_argnums=donate)
@@ -270,13 +268,13 @@ def _specs(tree):
     return jax.tree_util.tree_map(seq_spec, tree)
 
 
-def initial_state_sharded(cfg: SimConfig, dev_mesh, body_arrays: BodyArrays, shape: Shape, Ga0, ta0) -> State:
+def initial_state_sharded(cfg, dev_mesh, body_arrays: BodyArrays, shape: Shape, Ga0, ta0) -> State:
     state = jax.eval_shape(functools.partial(_start_state, cfg), body_arrays, shape, Ga0, ta0)
     fn = _on_mesh(_start_state, cfg, dev_mesh, (P(), _specs(shape), seq_spec(Ga0), seq_spec(ta0)), _specs(state))
     return fn(body_arrays, shape, Ga0, ta0)
 
 
-def run_chunk_sharded(cfg: SimConfig, dev_mesh, body_arrays: BodyArrays, shape: Shape, state: State, inputs):
+def run_chunk_sharded(cfg, dev_mesh, body_arrays: BodyArrays, shape: Shape, state: State, inputs):
     out_specs = (_specs(state), (P(None, None, None, AXIS),) * 2)  # (x, delta) (C, V, 3, N)
     fn = _on_mesh(_scan_chunk, cfg, dev_mesh, (P(), _specs(shape), _specs(state), _specs(inputs)), out_specs,
                   donate=(2,))
