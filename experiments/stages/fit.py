@@ -18,12 +18,12 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 
 from jsoft.fit import FitOptions
+from jsoft.progress import progress_bar
 
 # The library's defaults (jsoft.fit.FitOptions) except shape_frames; why shape_frames and soft_weight have
 # these values: docs/measurements/fit.md.
@@ -85,17 +85,6 @@ def _write(run_dir, name: str, res, seconds: float, fingerprint: str) -> None:
                               "fingerprint": np.asarray(fingerprint)})
 
 
-def _progress(total: int):
-    """A live bar on a terminal; in a log file a whole line every 30 s (jsoft.train's)."""
-    if sys.stderr.isatty():
-        from tqdm import tqdm
-
-        return tqdm(total=total, desc="fit", unit="frame")
-    from jsoft.train import _LogLines
-
-    return _LogLines(total, 0, "fit")
-
-
 def run(args: argparse.Namespace) -> int:
     import jax
 
@@ -146,7 +135,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"fit: {len(names) - len(todo)} of {len(names)} sequences already fitted with these options")
         # Progress over every sequence's frames: a fitted one advances as it is fitted, a stored one
         # when it has been scored (scoring a whole stored run takes a while too).
-        bar = _progress(sum(dyna.num_frames(n) for n in names))
+        bar = progress_bar(sum(dyna.num_frames(n) for n in names), "fit", unit="frame")
         try:
             for name in names:
                 if name in todo:
@@ -262,7 +251,7 @@ def _fit_shard(run_dir, dyna, h5, body, names, options, rig, vertices, fingerpri
             bar.update(n)
 
     t0 = time.perf_counter()
-    bar = _progress(sum(dyna.num_frames(n) for n in names))
+    bar = progress_bar(sum(dyna.num_frames(n) for n in names), "fit", unit="frame")
     try:
         fitlib.fit_sequences(body, [lambda n=n: load(n) for n in names], devices=devices, rig=rig,
                              vertices=vertices, options=options, names=[f"{h5}:{n}" for n in names],
