@@ -8,10 +8,13 @@ The public surface:
                                                               (carry: jsoft.stream_init; causal descriptor)
     jsoft.animate(params, body, beta, theta, trans, fps) -> posed vertices with soft tissue
     jsoft.save(path, params, meta) / jsoft.load(path) -> (params, meta)
+    jsoft.num_betas(params), jsoft.num_vertices(params)      sizes the model reads and returns
 and the packages jsoft.body (body models), jsoft.motion, jsoft.sim, jsoft.fit, jsoft.models.
 """
 from jsoft import body, errors, motion
-from jsoft.api import animate, apply, descriptor, for_inference, init_state, load, save, step, stream_init, stream_step
+from jsoft.api import (animate, apply, descriptor, for_inference, init_state, load, num_betas, num_vertices, save,
+                       step, stream_init, stream_step)
 
 __version__ = "0.1.0"
-__all__ = ["body", "errors", "motion", "descriptor", "apply", "step", "init_state", "stream_step", "stream_init", "animate", "for_inference", "save", "load"]
+__all__ = ["body", "errors", "motion", "descriptor", "apply", "step", "init_state", "stream_step", "stream_init",
+           "animate", "for_inference", "save", "load", "num_betas", "num_vertices"]

@@ -1,4 +1,5 @@
-"""The small public surface: descriptor, apply, step, stream_step, animate, for_inference, save, load.
+"""The small public surface: descriptor, apply, step, stream_step, animate, for_inference, save, load, and
+the sizes a caller needs (num_betas, num_vertices).
 
 A trained model is one plain param tree,
     {"pose_ae": E_pose/E_mesh/D_mesh params (absent for the raw-theta ablation),
@@ -51,6 +52,16 @@ def for_inference(params, dtype=jnp.float32):
     return {**params, "soft_ae": soft_ae.for_inference(params["soft_ae"], dtype)}
 
 
+def num_betas(params) -> int:
+    """How many shape parameters the model reads: a longer beta is cut to its first num_betas entries."""
+    return regressor.num_betas(params["regressor"])
+
+
+def num_vertices(params) -> int:
+    """V of the offsets (..., V, 3) the model returns."""
+    return soft_ae.num_vertices(params["soft_ae"])
+
+
 def init_state(params, batch_shape=()):
     """Zero GRU state (*batch_shape, H) for `step`: the start of a sequence."""
     return jnp.zeros(tuple(batch_shape) + (regressor.state_size(params["regressor"]),), jnp.float32)
@@ -67,13 +78,12 @@ def step(params, state, gamma_t, beta):
 
 def stream_init(params, batch_shape=()):
     """Carry (a dict of arrays with leading dims batch_shape) of `stream_step` before a sequence's first frame."""
-    gamma_size = params["regressor"]["norm"]["gamma"]["mean"].shape[-1]
-    return {"state": init_state(params, batch_shape),
-            "motion": _descriptor.causal_init(_descriptor.pose_size(gamma_size), batch_shape)}
+    pose_size = _descriptor.pose_size(regressor.gamma_size(params["regressor"]))
+    return {"state": init_state(params, batch_shape), "motion": _descriptor.causal_init(pose_size, batch_shape)}
 
 
 def stream_step(params, carry, theta_t, trans_t, beta, fps: float = MODEL_FPS):
-    """Streaming from poses: (carry, theta_t (..., K, 3), trans_t (..., 3) metres, beta (..., B)) -> (carry, offsets (..., V, 3)).
+    """Streaming from poses: carry, theta_t (..., K, 3), trans_t (..., 3) m, beta (..., B) -> (carry, offsets (..., V, 3)).
 
     The causal descriptor (`jsoft.models.descriptor.causal_step`, which sees no future frame) then `step`.
     Its derivative terms are backward differences where `descriptor` takes central ones, so the offsets

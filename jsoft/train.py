@@ -76,19 +76,6 @@ class TrainConfig(NamedTuple):
     keep_checkpoints: int = 2
     validate_every: int = 0
 
-    @classmethod
-    def from_dict(cls, d: dict, where: str | None = None) -> "TrainConfig":
-        """Build from a config mapping (e.g. a YAML section); unknown keys and bad values -> ConfigError."""
-        if not isinstance(d, dict):
-            raise ConfigError(where, f"training config is a {type(d).__name__}", "a mapping")
-        unknown = sorted(set(d) - set(cls._fields))
-        if unknown:
-            raise ConfigError(where, f"unknown training key(s) {', '.join(map(str, unknown))}",
-                              "some of " + ", ".join(cls._fields))
-        config = cls(**d)
-        check_config(config, where)
-        return config
-
 
 # Fields that may change between a run and its resumption without changing its numbers.
 _RESUME_FREE = {"epochs", "checkpoint_every", "keep_checkpoints", "validate_every"}
@@ -185,7 +172,7 @@ def make_optimizer(config: TrainConfig, total_steps: int | None = None) -> optax
     if config.clip_norm is not None:
         opt = optax.chain(optax.clip_by_global_norm(float(config.clip_norm)), opt)
     # One flat vector instead of one small update per leaf: the same numbers (Adam is elementwise),
-    # a third less compile time and a faster step for models made of many small layers.
+    # less compile time and a faster step for models made of many small layers (docs/measurements/models.md).
     return optax.flatten(opt)
 
 

@@ -33,11 +33,12 @@ def test_shapes_determinism_and_root_ignored():
     b = pose_ae.init(jax.random.key(0), CFG, body, theta)
     for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-    z = pose_ae.encode_pose(a, jnp.asarray(theta), CFG)
+    z = pose_ae.encode_pose(a, jnp.asarray(theta))
     assert z.shape == (256, 4)
     spun = jnp.asarray(theta).at[:, 0].set(0.0)
-    np.testing.assert_allclose(np.asarray(pose_ae.encode_pose(a, spun, CFG)), np.asarray(z), atol=1e-6)
-    assert pose_ae.decode_mesh(a, z, CFG).shape == (256, body.num_vertices, 3)
+    np.testing.assert_allclose(np.asarray(pose_ae.encode_pose(a, spun)), np.asarray(z), atol=1e-6)
+    assert pose_ae.decode_mesh(a, z).shape == (256, body.num_vertices, 3)
+    assert pose_ae.latent_size(a) == CFG.latent and pose_ae.num_joints(a) == body.num_joints
 
 
 def test_mesh_basis_is_exact_for_the_vertex_loss():
@@ -54,12 +55,13 @@ def test_loss_decreases_and_beats_the_mean_pose(tmp_path):
     body = toy_body()
     theta = _poses(512)
     params = pose_ae.init(jax.random.key(2), CFG, body, theta)
-    data = pose_ae.make_batch(params, body, theta)
-    before = pose_ae.mesh_error_mm(params, body, jnp.asarray(theta[:128]), CFG)
-    params, hist = fit(partial(pose_ae.loss, config=CFG), params, {k: np.asarray(v) for k, v in data.items()},
+    t = jnp.asarray(theta, jnp.float32)
+    data = {"feat": pose_ae.pose_input(t), "coef": pose_ae.to_coefficients(params, pose_ae.mesh_at_mean_shape(body, t))}
+    before = pose_ae.mesh_error_mm(params, body, jnp.asarray(theta[:128]))
+    params, hist = fit(pose_ae.loss, params, {k: np.asarray(v) for k, v in data.items()},
                        TrainConfig(epochs=30, batch_size=64, learning_rate=3e-3), progress=False)
     assert hist["loss"][-1] < 0.3 * hist["loss"][0]
-    after = float(pose_ae.mesh_error_mm(params, body, jnp.asarray(theta[:128]), CFG))
+    after = float(pose_ae.mesh_error_mm(params, body, jnp.asarray(theta[:128])))
     mean_mesh = pose_ae.mesh_at_mean_shape(body, jnp.asarray(theta[:128])).mean(0)
     baseline = 1000 * float(jnp.mean(jnp.linalg.norm(pose_ae.mesh_at_mean_shape(body, jnp.asarray(theta[:128])) - mean_mesh, axis=-1)))
     assert after < float(before) and after < 0.5 * baseline
@@ -78,7 +80,7 @@ def test_theta_bar_is_smooth_on_a_real_clip():
     theta, trans = resample(theta, trans, fps, 60.0)
     cfg = pose_ae.PoseAEConfig(latent=10, hidden=64, residual_units=1, mesh_pcs=32)
     params = pose_ae.init(jax.random.key(3), cfg, body, np.asarray(theta))
-    z = np.asarray(pose_ae.encode_pose(params, jnp.asarray(theta), cfg))
+    z = np.asarray(pose_ae.encode_pose(params, jnp.asarray(theta)))
     x = np.asarray(pose_ae.pose_input(jnp.asarray(theta)))
 
     def roughness(sig):

@@ -29,13 +29,13 @@ def test_scan_equals_step_loop_and_zero_initial_state(order):
     params = R.init(jax.random.PRNGKey(0), cfg, gamma, beta, z)
     if order:
         params = _with_random_autoregression(params)
-    codes, h_last = R.apply(params, gamma, beta, None, cfg)
+    codes, h_last = R.apply(params, gamma, beta)
     state = jnp.zeros((gamma.shape[0], R.state_size(params)))
-    codes_zero, _ = R.apply(params, gamma, beta, state, cfg)
+    codes_zero, _ = R.apply(params, gamma, beta, state)
     np.testing.assert_allclose(np.asarray(codes_zero), np.asarray(codes), atol=1e-6)
     steps = []
     for t in range(gamma.shape[1]):
-        state, zt = R.step(params, state, gamma[:, t], beta, cfg)
+        state, zt = R.step(params, state, gamma[:, t], beta)
         steps.append(zt)
     np.testing.assert_allclose(np.asarray(jnp.stack(steps, 1)), np.asarray(codes), atol=1e-5)
     np.testing.assert_allclose(np.asarray(state), np.asarray(h_last), atol=1e-5)
@@ -48,11 +48,11 @@ def test_batch_equals_single_and_chunks_continue(order):
     params = R.init(jax.random.PRNGKey(1), cfg, gamma, beta, z)
     if order:
         params = _with_random_autoregression(params, 1)
-    batched, _ = R.apply(params, gamma, beta, None, cfg)
-    single, _ = R.apply(params, gamma[1], beta[1], None, cfg)
+    batched, _ = R.apply(params, gamma, beta)
+    single, _ = R.apply(params, gamma[1], beta[1])
     np.testing.assert_allclose(np.asarray(batched[1]), np.asarray(single), atol=1e-6)
-    first, h = R.apply(params, gamma[1, :5], beta[1], None, cfg)
-    rest, _ = R.apply(params, gamma[1, 5:], beta[1], h, cfg)
+    first, h = R.apply(params, gamma[1, :5], beta[1])
+    rest, _ = R.apply(params, gamma[1, 5:], beta[1], h)
     np.testing.assert_allclose(np.asarray(jnp.concatenate([first, rest])), np.asarray(single), atol=1e-5)
 
 
@@ -61,13 +61,13 @@ def test_loss_terms_and_finite_gradients():
     cfg = R.RegressorConfig(hidden=16)
     params = R.init(jax.random.PRNGKey(2), cfg, gamma, beta, z)
     batch = {"gamma": gamma, "beta": beta, "z": z, "mask": jnp.ones(gamma.shape[:2])}
-    (value, terms), grads = jax.value_and_grad(lambda p: R.loss(p, batch, None, cfg), has_aux=True)(params)
+    (value, terms), grads = jax.value_and_grad(lambda p: R.loss(p, batch), has_aux=True)(params)
     assert set(terms) == {"pos", "vel", "acc"}
     np.testing.assert_allclose(float(value), float(sum(terms.values())), rtol=1e-6)
     assert all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree_util.tree_leaves(grads))
     # A perfect prediction has zero loss: check the pos term by hand on the readout itself.
-    pred, _ = R.apply(params, gamma, beta, None, cfg)
-    zero, _ = R.loss(params, dict(batch, z=pred), None, cfg)
+    pred, _ = R.apply(params, gamma, beta)
+    zero, _ = R.loss(params, dict(batch, z=pred))
     assert float(zero) < 1e-10
 
 
@@ -83,13 +83,15 @@ def test_model_trained_on_the_first_betas_reads_only_those():
     gamma, beta, z = _data(2, b=6)
     cfg = R.RegressorConfig(hidden=16)
     params = R.init(jax.random.PRNGKey(2), cfg, gamma, beta[:, :2], z)
-    short, _ = R.apply(params, gamma, beta[:, :2], None, cfg)
-    full, _ = R.apply(params, gamma, beta, None, cfg)  # the other four are ignored, not an error
+    assert R.num_betas(params) == 2 and R.cut_beta(params, beta).shape == (beta.shape[0], 2)
+    assert (R.gamma_size(params), R.latent_size(params)) == (gamma.shape[-1], z.shape[-1])
+    short, _ = R.apply(params, gamma, beta[:, :2])
+    full, _ = R.apply(params, gamma, beta)  # the other four are ignored, not an error
     np.testing.assert_array_equal(np.asarray(full), np.asarray(short))
     other = beta.at[:, 2:].set(100.0)
-    np.testing.assert_array_equal(np.asarray(R.apply(params, gamma, other, None, cfg)[0]), np.asarray(short))
+    np.testing.assert_array_equal(np.asarray(R.apply(params, gamma, other)[0]), np.asarray(short))
     changed = beta.at[:, 1].add(1.0)
-    assert not np.allclose(np.asarray(R.apply(params, gamma, changed, None, cfg)[0]), np.asarray(short))
+    assert not np.allclose(np.asarray(R.apply(params, gamma, changed)[0]), np.asarray(short))
 
 
 def _linear_ar_data(seed=0, n=12, t=200, d=3, latent=2):

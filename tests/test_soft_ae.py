@@ -119,7 +119,7 @@ def test_untrained_autoencoder_is_exactly_the_pca_reconstruction(untrained, pca2
     # the same params from a precomputed, larger PCA (truncated to pca_dim) give the same model
     from_pca = soft_ae.init(jax.random.key(0), CFG, pca20)
     np.testing.assert_allclose(reconstruct(from_pca, TEST), got, atol=1e-7)
-    assert soft_ae.latent_dim(untrained) == LATENT and soft_ae.num_vertices(untrained) == G * G
+    assert soft_ae.latent_size(untrained) == LATENT and soft_ae.num_vertices(untrained) == G * G
 
 
 def test_config_errors(pca20):

@@ -11,7 +11,7 @@ import pytest
 import jsoft
 from jsoft.bench.model import TINY, build_model, synthetic_walk
 from jsoft.body.toy import toy_body
-from jsoft.models import descriptor
+from jsoft.models import descriptor, pose_ae
 
 T = 12
 
@@ -29,7 +29,7 @@ def setup():
 
 def _causal(pose_params, theta, trans, raw_theta=False):
     """gamma (N, T, D) of `causal_step` run frame by frame over theta (N, T, K, 3)."""
-    size = pose_params["e_pose"]["out"]["w"].shape[1] if not raw_theta else 9 * (theta.shape[-2] - 1)
+    size = 9 * (theta.shape[-2] - 1) if raw_theta else pose_ae.latent_size(pose_params)
     carry, out = descriptor.causal_init(size, theta.shape[:1]), []
     for t in range(theta.shape[1]):
         carry, g = descriptor.causal_step(pose_params, carry, theta[:, t], trans[:, t], 60.0, raw_theta=raw_theta)
@@ -51,7 +51,8 @@ def test_causal_descriptor_is_the_offline_one_of_the_frames_so_far(setup, raw_th
     # From t = 2 on: the last frame of the offline descriptor on frames 0..t, but the pose acceleration is
     # the second backward difference (twice the offline last frame's).
     for t in range(2, T):
-        last = np.asarray(descriptor.descriptor(pose, theta[:, :t + 1], trans[:, :t + 1], 60.0, raw_theta=raw_theta))[:, -1]
+        last = np.asarray(descriptor.descriptor(pose, theta[:, :t + 1], trans[:, :t + 1], 60.0,
+                                                raw_theta=raw_theta))[:, -1]
         np.testing.assert_allclose(np.delete(causal[:, t], np.r_[acc], -1), np.delete(last, np.r_[acc], -1),
                                    rtol=1e-4, atol=1e-3)
         second = (causal[:, t, n:2 * n] - causal[:, t - 1, n:2 * n]) * 60.0
@@ -61,6 +62,9 @@ def test_causal_descriptor_is_the_offline_one_of_the_frames_so_far(setup, raw_th
     assert np.all(causal[:, 1, acc] == 0) and np.all(causal[:, 1, -9:-6] == 0)
     last = np.asarray(descriptor.descriptor(pose, theta[:, :2], trans[:, :2], 60.0, raw_theta=raw_theta))[:, -1]
     np.testing.assert_allclose(causal[:, 1, n:2 * n], last[:, n:2 * n], rtol=1e-4, atol=1e-3)
+    # ... which is what the offline descriptor of one frame says.
+    first = np.asarray(descriptor.descriptor(pose, theta[:, :1], trans[:, :1], 60.0, raw_theta=raw_theta))[:, 0]
+    np.testing.assert_allclose(causal[:, 0], first, atol=1e-5)
 
 
 def test_stream_step_is_step_on_the_causal_descriptor(setup):

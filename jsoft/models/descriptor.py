@@ -55,15 +55,14 @@ def root_motion(theta, trans, fps: float):
     rel = jnp.swapaxes(rot[..., :-1, :, :], -1, -2) @ rot[..., 1:, :, :]
     w = matrix_to_aa(rel) * fps  # (..., T-1, 3), root frame
     if w.shape[-2] == 0:
-        spin = jnp.zeros(rot.shape[:-2])
+        spin = jnp.zeros(rot.shape[:-1])  # one frame: (..., 1, 3)
     else:
         spin = 0.5 * (jnp.concatenate([w[..., :1, :], w], -2) + jnp.concatenate([w, w[..., -1:, :]], -2))
     up = jnp.swapaxes(rot, -1, -2)[..., :, 1]  # R^T e_y
     return jnp.concatenate([vel_h, acc_h, spin, up], -1)
 
 
-def descriptor(pose_params, theta, trans, fps: float, *, raw_theta: bool = False,
-               config: pose_ae.PoseAEConfig = pose_ae.PoseAEConfig()):
+def descriptor(pose_params, theta, trans, fps: float, *, raw_theta: bool = False):
     """gamma (..., T, D) for theta (..., T, K, 3), trans (..., T, 3) at fps frames per second.
 
     D = 3 * L + 12 with L the pose latent size (or the raw pose-feature size with raw_theta).
@@ -71,7 +70,7 @@ def descriptor(pose_params, theta, trans, fps: float, *, raw_theta: bool = False
     if raw_theta:
         pose = pose_ae.pose_input(theta)
     else:
-        pose = pose_ae.encode_pose(pose_params, theta, config)
+        pose = pose_ae.encode_pose(pose_params, theta)
     vel = time_derivative(pose, fps)
     acc = time_derivative(vel, fps)
     return jnp.concatenate([pose, vel, acc, root_motion(theta, trans, fps)], -1)
@@ -101,7 +100,11 @@ def causal_step(pose_params, carry: dict, theta_t, trans_t, fps: float, *, raw_t
     """
     pose = pose_ae.pose_input(theta_t) if raw_theta else pose_ae.encode_pose(pose_params, theta_t)
     seen = carry["seen"]
-    known = lambda n, x, fill, dims: jnp.where(jnp.expand_dims(seen >= n, tuple(range(-dims, 0))), x, fill)  # noqa: E731
+
+    def known(n, x, fill, dims):
+        """x where at least n frames were seen, else fill; x has `dims` axes after the batch ones."""
+        return jnp.where(jnp.expand_dims(seen >= n, tuple(range(-dims, 0))), x, fill)
+
     vel = (pose - known(1, carry["pose"], pose, 1)) * fps
     acc = (vel - known(2, carry["vel"], vel, 1)) * fps
     root_t = theta_t[..., None, :1, :]  # (..., 1, 1, 3): the root only

@@ -27,12 +27,16 @@ from jsoft.body.lbs import pose_feature
 from jsoft.body.rotations import aa_to_matrix
 
 
+ACTIVATION = "elu"  # fixed, so the params alone define the forward pass (no config at apply time)
+
+
 class PoseAEConfig(NamedTuple):
+    """Sizes of the pose autoencoder, used by `init` only: the forward pass reads them from the param shapes."""
+
     latent: int = 10
     hidden: int = 256
     residual_units: int = 2
     mesh_pcs: int = 128
-    activation: str = "elu"
 
 
 def root_free(theta):
@@ -59,7 +63,6 @@ def fit_mesh_basis(meshes, n: int):
     """Orthonormal PCA basis of meshes (N, V, 3): {"mean": (V*3,), "basis": (V*3, n)} (NumPy, float64 SVD)."""
     x = np.asarray(meshes, np.float64).reshape(len(meshes), -1)
     mean = x.mean(0)
-    # The Gram matrix route is cheap when N is small; SVD of the centred data otherwise.
     _, _, vt = np.linalg.svd(x - mean, full_matrices=False)
     n = min(n, vt.shape[0])
     return {"mean": jnp.asarray(mean, jnp.float32), "basis": jnp.asarray(vt[:n].T, jnp.float32)}
@@ -84,10 +87,20 @@ def _init_mlp(key, d_in, d_out, config: PoseAEConfig):
             "out": nn.init_dense(k3, config.hidden, d_out)}
 
 
-def _apply_mlp(params, x, config: PoseAEConfig):
-    act = nn.activation(config.activation)
-    h = nn.apply_residual_stack(params["res"], nn.apply_dense(params["inp"], x), nn.ResidualConfig(config.activation))
+def _apply_mlp(params, x):
+    act = nn.activation(ACTIVATION)
+    h = nn.apply_residual_stack(params["res"], nn.apply_dense(params["inp"], x), nn.ResidualConfig(ACTIVATION))
     return nn.apply_dense(params["out"], act(h))
+
+
+def latent_size(params) -> int:
+    """The latent size L of theta_bar."""
+    return params["e_pose"]["out"]["w"].shape[-1]
+
+
+def num_joints(params) -> int:
+    """K of the poses the encoder reads (pose_input has 9 (K - 1) entries)."""
+    return params["pose_norm"]["mean"].shape[-1] // 9 + 1
 
 
 def init(key, config: PoseAEConfig, body: Body, train_theta) -> dict:
@@ -111,44 +124,38 @@ def init(key, config: PoseAEConfig, body: Body, train_theta) -> dict:
     }
 
 
-def encode_pose_feature(params, feat, config: PoseAEConfig = PoseAEConfig()):
+def encode_pose_feature(params, feat):
     """E_pose on precomputed pose_input features (..., 9(K-1)) -> (..., latent)."""
     x = (feat - params["pose_norm"]["mean"]) / params["pose_norm"]["std"]
-    return _apply_mlp(params["e_pose"], x, config)
+    return _apply_mlp(params["e_pose"], x)
 
 
-def encode_pose(params, theta, config: PoseAEConfig = PoseAEConfig()):
+def encode_pose(params, theta):
     """theta_bar = E_pose(theta): (..., K, 3) -> (..., latent). The root rotation is ignored."""
-    return encode_pose_feature(params, pose_input(theta), config)
+    return encode_pose_feature(params, pose_input(theta))
 
 
-def encode_coef(params, coef, config: PoseAEConfig = PoseAEConfig()):
+def encode_coef(params, coef):
     """E_mesh on mesh-basis coefficients (..., P) -> (..., latent)."""
-    return _apply_mlp(params["e_mesh"], coef / params["coef_scale"], config)
+    return _apply_mlp(params["e_mesh"], coef / params["coef_scale"])
 
 
-def encode_mesh(params, meshes, config: PoseAEConfig = PoseAEConfig()):
+def encode_mesh(params, meshes):
     """E_mesh: M(theta, 0) (..., V, 3) -> (..., latent)."""
-    return encode_coef(params, to_coefficients(params, meshes), config)
+    return encode_coef(params, to_coefficients(params, meshes))
 
 
-def decode_coef(params, z, config: PoseAEConfig = PoseAEConfig()):
+def decode_coef(params, z):
     """D_mesh to mesh-basis coefficients: (..., latent) -> (..., P)."""
-    return _apply_mlp(params["d_mesh"], z, config) * params["coef_scale"]
+    return _apply_mlp(params["d_mesh"], z) * params["coef_scale"]
 
 
-def decode_mesh(params, z, config: PoseAEConfig = PoseAEConfig()):
+def decode_mesh(params, z):
     """D_mesh: (..., latent) -> (..., V, 3), the normalised ("deshaped") pose's mesh at mean shape."""
-    return from_coefficients(params, decode_coef(params, z, config))
+    return from_coefficients(params, decode_coef(params, z))
 
 
-def make_batch(params, body: Body, theta):
-    """Training inputs for poses (N, K, 3): {"feat": (N, 9(K-1)), "coef": (N, P)}."""
-    meshes = jax.jit(lambda t: mesh_at_mean_shape(body, t))(jnp.asarray(theta, jnp.float32))
-    return {"feat": pose_input(jnp.asarray(theta, jnp.float32)), "coef": to_coefficients(params, meshes)}
-
-
-def loss(params, batch, key=None, config: PoseAEConfig = PoseAEConfig()):
+def loss(params, batch, key=None):
     """Sum of the two reconstruction terms, each a mean squared vertex error in cm^2.
 
     batch: {"feat": (N, 9(K-1)), "coef": (N, P)}. The squared error in the orthonormal basis equals
@@ -157,15 +164,15 @@ def loss(params, batch, key=None, config: PoseAEConfig = PoseAEConfig()):
     """
     v = params["mesh_basis"]["mean"].shape[0] // 3
     coef = batch["coef"]
-    via_mesh = decode_coef(params, encode_coef(params, coef, config), config)
-    via_pose = decode_coef(params, encode_pose_feature(params, batch["feat"], config), config)
+    via_mesh = decode_coef(params, encode_coef(params, coef))
+    via_pose = decode_coef(params, encode_pose_feature(params, batch["feat"]))
     mesh_term = 1e4 * jnp.mean(jnp.sum((via_mesh - coef) ** 2, -1)) / v
     pose_term = 1e4 * jnp.mean(jnp.sum((via_pose - coef) ** 2, -1)) / v
     return mesh_term + pose_term, {"mesh": mesh_term, "pose": pose_term}
 
 
-def mesh_error_mm(params, body: Body, theta, config: PoseAEConfig = PoseAEConfig()):
+def mesh_error_mm(params, body: Body, theta):
     """Mean per-vertex distance (mm) between M(theta, 0) and D_mesh(E_pose(theta)), over (N, K, 3) poses."""
     truth = mesh_at_mean_shape(body, theta)
-    rec = decode_mesh(params, encode_pose(params, theta, config), config)
+    rec = decode_mesh(params, encode_pose(params, theta))
     return 1000.0 * jnp.mean(jnp.linalg.norm(rec - truth, axis=-1))

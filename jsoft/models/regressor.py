@@ -23,11 +23,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from jsoft import nn
+from jsoft.models.dyna_baseline import ar_spectral_radius
+
+ACTIVATION = "elu"  # fixed, so the params alone define the forward pass (no config at apply time)
 
 
 class RegressorConfig(NamedTuple):
+    """Sizes of the regressor, used by `init` only: the forward pass reads them from the param shapes."""
+
     hidden: int = 256
-    activation: str = "elu"
     ar_order: int = 0  # past codes the linear autoregressive path reads (0: no such path)
 
 
@@ -61,15 +65,36 @@ def init(key, config: RegressorConfig, gamma, beta, z) -> dict:
     return params
 
 
+def num_betas(params) -> int:
+    """B, the number of shape parameters the regressor was trained with (and reads)."""
+    return params["norm"]["beta"]["mean"].shape[-1]
+
+
+def cut_beta(params, beta):
+    """beta (..., B') -> (..., B): the first B = `num_betas` entries, the ones the regressor reads."""
+    return beta[..., :num_betas(params)]
+
+
+def gamma_size(params) -> int:
+    """D, the size of the motion descriptor the regressor reads."""
+    return params["norm"]["gamma"]["mean"].shape[-1]
+
+
+def latent_size(params) -> int:
+    """L, the size of the soft-tissue codes it returns."""
+    return params["norm"]["z"]["mean"].shape[-1]
+
+
 def _normalised(params, gamma, beta):
     """Normalised descriptor (..., T, D) and shape (..., B) (beta cut to the training size)."""
-    beta = beta[..., : params["norm"]["beta"]["mean"].shape[-1]]
+    beta = cut_beta(params, beta)
     g = (gamma - params["norm"]["gamma"]["mean"]) / params["norm"]["gamma"]["std"]
     bn = (beta - params["norm"]["beta"]["mean"]) / params["norm"]["beta"]["std"]
     return g, bn
 
 
 def ar_order(params) -> int:
+    """Past codes the autoregressive path reads (0: no such path)."""
     return params["ar"]["a"].shape[0] if "ar" in params else 0
 
 
@@ -161,21 +186,20 @@ def init_autoregression(params, data, ridges=(1e-3, 1e-2, 1e-1, 1.0), max_radius
 
 def companion_radius(params, bn) -> float:
     """Largest |eigenvalue| of the autoregression's companion matrix at normalised shape bn (B,)."""
-    from jsoft.models.dyna_baseline import ar_spectral_radius
-
     w = np.asarray(_ar_weights(params, jnp.asarray(bn, jnp.float32)), np.float64)
     return ar_spectral_radius(np.einsum("s,kjsi->kij", w, np.asarray(params["ar"]["a"], np.float64)))
 
 
-def _inputs(params, g, bn, config: RegressorConfig):
+def _inputs(params, g, bn):
+    """h (..., T, H) = act(W_in [g, bn]) for normalised g (..., T, D), bn (..., B)."""
     bn = jnp.broadcast_to(bn[..., None, :], g.shape[:-1] + bn.shape[-1:])
-    act = nn.activation(config.activation)
+    act = nn.activation(ACTIVATION)
     return act(nn.apply_dense(params["inp"], jnp.concatenate([g, bn], -1)))
 
 
-def _readout(params, g, h, config: RegressorConfig):
+def _readout(params, g, h):
     """Normalised GRU output y (..., L)."""
-    act = nn.activation(config.activation)
+    act = nn.activation(ACTIVATION)
     return nn.apply_dense(params["out"], act(g + h))
 
 
@@ -185,7 +209,7 @@ def _denormalise(params, zn):
 
 def state_size(params) -> int:
     """Size of the streaming state: the GRU's, plus the last ar_order normalised codes."""
-    return nn.gru_hidden_size(params["gru"]) + ar_order(params) * params["out"]["w"].shape[-1]
+    return nn.gru_hidden_size(params["gru"]) + ar_order(params) * latent_size(params)
 
 
 def _split_state(params, state):
@@ -193,18 +217,18 @@ def _split_state(params, state):
     return state[..., :h], state[..., h:].reshape(state.shape[:-1] + (order, -1)) if order else None
 
 
-def apply(params, gamma, beta, h0=None, config: RegressorConfig = RegressorConfig()):
+def apply(params, gamma, beta, h0=None):
     """gamma (..., T, D), beta (..., B) -> (codes (..., T, L), final state (..., S), S = `state_size`).
 
     beta's leading dims broadcast against gamma's; only its first k entries are read (k = the size of
     the training betas). h0 = None starts from the zero state.
     """
     g_in, bn = _normalised(params, gamma, beta)
-    h = _inputs(params, g_in, bn, config)
+    h = _inputs(params, g_in, bn)
     order = ar_order(params)
     h_gru, past = (None, None) if h0 is None else _split_state(params, h0)
     g, h_last = nn.apply_gru(params["gru"], h, h_gru)
-    y = _readout(params, g, h, config)
+    y = _readout(params, g, h)
     if not order:
         return _denormalise(params, y), h_last
     w = _ar_weights(params, bn)
@@ -225,13 +249,13 @@ def apply(params, gamma, beta, h0=None, config: RegressorConfig = RegressorConfi
     return _denormalise(params, jnp.moveaxis(zn, 0, -2)), state
 
 
-def step(params, state, gamma_t, beta, config: RegressorConfig = RegressorConfig()):
+def step(params, state, gamma_t, beta):
     """One streaming step: state (..., S), gamma_t (..., D), beta (..., B) -> (new state, code (..., L))."""
     g_in, bn = _normalised(params, gamma_t[..., None, :], beta)  # g_in (..., 1, D): a sequence of one frame
-    h = _inputs(params, g_in, bn, config)[..., 0, :]
+    h = _inputs(params, g_in, bn)[..., 0, :]
     h_gru, past = _split_state(params, state)
     g = nn.apply_gru_cell(params["gru"], h_gru, h)
-    y = _readout(params, g, h, config)
+    y = _readout(params, g, h)
     if not ar_order(params):
         return g, _denormalise(params, y)
     w = _ar_weights(params, bn)
@@ -239,7 +263,7 @@ def step(params, state, gamma_t, beta, config: RegressorConfig = RegressorConfig
     return jnp.concatenate([g, past.reshape(past.shape[:-2] + (-1,))], -1), _denormalise(params, zn)
 
 
-def loss(params, batch, key=None, config: RegressorConfig = RegressorConfig()):
+def loss(params, batch, key=None):
     """L_pos + L_vel + L_acc on normalised codes; batch {"gamma" (N,T,D), "beta" (N,B), "z" (N,T,L), "mask" (N,T)}.
 
     Velocities and accelerations are first and second differences in frames; the mask drops padded
@@ -250,7 +274,7 @@ def loss(params, batch, key=None, config: RegressorConfig = RegressorConfig()):
     if "ar" in params:
         params["ar"] = {**params["ar"], "lo": jax.lax.stop_gradient(params["ar"]["lo"]),
                         "hi": jax.lax.stop_gradient(params["ar"]["hi"])}
-    pred, _ = apply(params, batch["gamma"], batch["beta"], None, config)
+    pred, _ = apply(params, batch["gamma"], batch["beta"])
     std = params["norm"]["z"]["std"]
     e = (pred - batch["z"]) / std
     m = batch.get("mask", jnp.ones(e.shape[:-1], e.dtype))[..., None]

@@ -118,13 +118,13 @@ def _build(k_enc: Array, k_dec: Array, comps: Array, variance: Array, mean: Arra
     return {"norm": {"mean": mean, "scale": scale}, "encoder": encoder, "decoder": decoder}
 
 
-def latent_dim(params: dict) -> int:
-    """L."""
+def latent_size(params: dict) -> int:
+    """L, the size of the soft-tissue codes."""
     return params["encoder"]["down"]["w"].shape[1]
 
 
 def num_vertices(params: dict) -> int:
-    """V."""
+    """V, the vertices of the offsets it decodes."""
     return params["norm"]["mean"].shape[0] // 3
 
 
