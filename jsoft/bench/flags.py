@@ -63,6 +63,7 @@ def bench_flags(params: dict, flag_sets: dict[str, dict] | None = None, *, round
         cases["decoder"][name] = blocking(dc, params["soft_ae"], z)
         cases["apply"][name] = blocking(ap, params, g_n, beta_n, frames=avatars * t_len)
         cases["apply_bfloat16"][name] = blocking(ap16, p16, g_n, beta_n, frames=avatars * t_len)
+        progress(f"  flags: compiled {name}")
     out: dict[str, Any] = {"sets": flag_sets, "errors": errors, "avatars": avatars, "frames_per_call": t_len}
     if "default" not in cases["frame"]:
         return out

@@ -88,6 +88,7 @@ def bench_inference(params: dict, *, rounds: int = 30, avatars=(1, 16, 256), fra
         thunks["decoder_unfolded"] = blocking(jax.jit(soft_ae.decode), raw["soft_ae"], z)
         f_raw = jax.jit(jsoft.stream_step)
         thunks["whole_frame_unfolded"] = streaming(lambda c: f_raw(raw, c, theta, trans, beta), carry)
+    progress(f"  compiled (whole frame {frame_s:.1f} s); timing {len(thunks)} calls interleaved, {rounds} rounds")
     t = interleaved(thunks, rounds=rounds, calls=10, baseline="whole_frame")
     progress(f"  parts: encoder {t['pose_encoder']['median_ms']:.3f} ms, regressor {t['regressor']['median_ms']:.3f} ms,"
              f" decoder {t['decoder']['median_ms']:.3f} ms; jsoft.step {t['jsoft_step']['median_ms']:.3f} ms; whole "

@@ -47,12 +47,14 @@ def synthetic_walk(num_joints: int, frames: int, fps: float = 60.0, seed: int = 
     return theta, trans
 
 
-def build_model(body, sizes: ModelSizes = ModelSizes(), seed: int = 0) -> dict:
+def build_model(body, sizes: ModelSizes = ModelSizes(), seed: int = 0,
+                progress: Callable[[str], None] = lambda msg: None) -> dict:
     """{"pose_ae", "regressor", "soft_ae"} params from the real init functions on synthetic data.
 
     Random poses for the pose AE's mesh basis, smooth random offsets (combinations of the shape
     directions plus noise) for the soft-tissue AE's PCA, a synthetic walk for the regressor's
-    normalisation statistics. Untrained: the values do not change the speed.
+    normalisation statistics. Untrained: the values do not change the speed. `progress` hears of
+    each network (a minute in all on a loaded 2-core CPU).
     """
     import jsoft
     from jsoft.models import pose_ae, regressor, soft_ae
@@ -62,10 +64,12 @@ def build_model(body, sizes: ModelSizes = ModelSizes(), seed: int = 0) -> dict:
     k, b, v = body.num_joints, body.num_betas, body.num_vertices
     n = max(sizes.mesh_pcs, (sizes.soft_pca_dim or 2 * sizes.soft_latent)) + 32  # PCA needs more samples than components
     theta = (0.3 * rng.normal(size=(n, k, 3))).astype(np.float32)
+    progress("  building the pose autoencoder")
     pose_cfg = pose_ae.PoseAEConfig(latent=sizes.pose_latent, hidden=sizes.pose_hidden,
                                     residual_units=sizes.pose_units, mesh_pcs=sizes.mesh_pcs)
     pose_params = pose_ae.init(k_pose, pose_cfg, body, theta)
 
+    progress("  building the soft-tissue autoencoder (PCA of synthetic offsets)")
     sd = np.asarray(body.shapedirs)
     offsets = (np.einsum("vcb,nb->nvc", sd, 0.3 * rng.normal(size=(n, b)))
                + 0.002 * rng.normal(size=(n, v, 3))).astype(np.float32)
@@ -73,6 +77,7 @@ def build_model(body, sizes: ModelSizes = ModelSizes(), seed: int = 0) -> dict:
                                     units=sizes.soft_units)
     soft_params = soft_ae.init(k_soft, soft_cfg, jnp.asarray(offsets))
 
+    progress("  building the regressor")
     walks = [synthetic_walk(k, 60, seed=seed + s) for s in range(2)]
     th = jnp.asarray(np.stack([w[0] for w in walks]))
     tr = jnp.asarray(np.stack([w[1] for w in walks]))
@@ -99,7 +104,7 @@ def load_model(run: str | os.PathLike | None, body, sizes: ModelSizes = ModelSiz
             return params, {"source": os.fspath(path), "trained": meta.get("trained", True)}
         progress(f"  no model at {path}: building an untrained one")
     t0 = time.perf_counter()
-    params = build_model(body, sizes)
+    params = build_model(body, sizes, progress=progress)
     return params, {"source": "built (real init functions, untrained)", "sizes": sizes._asdict(),
                     "build_s": time.perf_counter() - t0}
 

@@ -64,9 +64,7 @@ def run_suite(run: str | os.PathLike | None = None, config: SuiteConfig = SuiteC
     t_start = time.perf_counter()
     body = jsoft.body.default() if body is None else body
     results: dict[str, Any] = {"format": FORMAT, "machine": machine_info(), "load_average": {"before": load_average()},
-                               "config": {k: (v._asdict() if hasattr(v, "_asdict") else v)
-                                          for k, v in config._asdict().items()},
-                               "targets": {**TARGETS}}
+                               "config": config._asdict(), "targets": {**TARGETS}}  # made JSON at the end
 
     def stamp(msg: str) -> None:
         progress(f"[{time.perf_counter() - t_start:6.1f} s] {msg}")
@@ -88,8 +86,8 @@ def run_suite(run: str | os.PathLike | None = None, config: SuiteConfig = SuiteC
             stamp("inference with XLA CPU option sets (compiled side by side, timed interleaved)")
             results["inference"]["flags"] = bench_flags(params, rounds=config.rounds, avatars=max(config.avatars),
                                                         progress=stamp)
-    for name in SECTIONS:
-        if name not in config.sections and name in ("fit", "sim"):
+    for name in ("fit", "sim"):
+        if name not in config.sections:
             results[name] = {"status": "skipped", "frames_per_s": target(
                 None, TARGETS[f"{name}_frames_per_s"], "higher", "frames/s")}
     if "fit" in config.sections:
