@@ -193,7 +193,7 @@ def run(args: argparse.Namespace) -> int:
         if summary is None:  # another process of a multi-host run: its sequences are written, process 0 merges
             return 0
     if args.validate:
-        from experiments.stages.data_validation import validate_dataset  # the simulator's own dataset report
+        from experiments.data_validation import validate_dataset  # the simulator's own dataset report
 
         with Timer() as t_val:
             summary["validation"] = validate_dataset(run_dir, body, splits, config=config)
