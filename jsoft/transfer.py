@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-from functools import partial
 from pathlib import Path
 
 import jax
@@ -48,8 +47,7 @@ def train_regressor(records, settings: dict, seed: int, ckpt_dir: Path | None, e
                      batch_size=min(batch_size or settings["batch_size"], len(data["gamma"])),
                      learning_rate=settings["learning_rate"], clip_norm=settings["clip_norm"], seed=seed,
                      schedule="cosine", final_lr_scale=0.1, checkpoint_every=500)
-    return fit(partial(regressor.loss, config=config), params, data, tc, ckpt_dir=ckpt_dir, resume=resume, desc=desc,
-               mesh=mesh)
+    return fit(regressor.loss, params, data, tc, ckpt_dir=ckpt_dir, resume=resume, desc=desc, mesh=mesh)
 
 
 def predict_codes(params, gamma, beta) -> np.ndarray:

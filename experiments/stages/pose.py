@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -81,15 +80,15 @@ def _coefficients(params, body, theta, chunk=2048):
     return np.concatenate([np.asarray(fn(jnp.asarray(theta[i:i + chunk]))) for i in range(0, len(theta), chunk)])
 
 
-def evaluate(params, body, theta, config, chunk=2048) -> dict:
+def evaluate(params, body, theta, chunk=2048) -> dict:
     """Mean vertex error (mm) of D_mesh(E_pose(theta)) and D_mesh(E_mesh(M)) against M(theta, 0)."""
     from jsoft.models import pose_ae
 
     @jax.jit
     def errs(t):
         truth = pose_ae.mesh_at_mean_shape(body, t)
-        via_pose = pose_ae.decode_mesh(params, pose_ae.encode_pose(params, t, config), config)
-        via_mesh = pose_ae.decode_mesh(params, pose_ae.encode_mesh(params, truth, config), config)
+        via_pose = pose_ae.decode_mesh(params, pose_ae.encode_pose(params, t))
+        via_mesh = pose_ae.decode_mesh(params, pose_ae.encode_mesh(params, truth))
         d = lambda a: jnp.sum(jnp.mean(jnp.linalg.norm(a - truth, axis=-1), -1))  # noqa: E731
         return d(via_pose), d(via_mesh)
 
@@ -100,7 +99,7 @@ def evaluate(params, body, theta, config, chunk=2048) -> dict:
     return {"mesh_error_mm": float(tot[0]), "mesh_branch_error_mm": float(tot[1]), "poses": int(len(theta))}
 
 
-def figure(params, body, theta, config, path, frames: int) -> None:
+def figure(params, body, theta, path, frames: int) -> None:
     """Input poses (top) and their normalised poses D_mesh(E_pose(theta)) (bottom), like SoftSMPL Fig. 5."""
     from jsoft.models import pose_ae
     from jsoft.viz.render import render, save_png, tile
@@ -108,7 +107,7 @@ def figure(params, body, theta, config, path, frames: int) -> None:
     idx = np.linspace(0, len(theta) - 1, frames).astype(int)
     t = jnp.asarray(theta[idx])
     truth = np.asarray(pose_ae.mesh_at_mean_shape(body, t))
-    rec = np.asarray(pose_ae.decode_mesh(params, pose_ae.encode_pose(params, t, config), config))
+    rec = np.asarray(pose_ae.decode_mesh(params, pose_ae.encode_pose(params, t)))
     faces = np.asarray(body.faces)
     images = [render(v, faces, size=(256, 320)) for v in truth] + [render(v, faces, size=(256, 320)) for v in rec]
     labels = [f"input pose {i}" for i in idx] + ["normalised (E_pose -> D_mesh)"] * len(idx)
@@ -145,18 +144,18 @@ def run(args: argparse.Namespace) -> int:
     tc = TrainConfig(epochs=p["epochs"], batch_size=min(p["batch_size"], len(theta)), learning_rate=p["learning_rate"],
                      seed=cfg["seed"], checkpoint_every=500)
     with Timer() as t_train:
-        params, history = fit(partial(pose_ae.loss, config=config), params, data, tc,
+        params, history = fit(pose_ae.loss, params, data, tc,
                               ckpt_dir=run_dir / "logs" / "pose_ckpt", resume=not args.force, desc="pose",
                               mesh=distributed.mesh_from_config(cfg))
     if not distributed.is_main():  # every process trained the same replicated params; one writes them
         return 0
-    result = evaluate(params, body, held, config)
+    result = evaluate(params, body, held)
     result.update({"train_poses": int(len(theta)), "clips": used, "excluded_clips": sorted(exclude),
                    "train_s": t_train.s, "prepare_s": t_collect.s + t_prep.s,
                    "steps_per_s": history.get("steps_per_s"), "final_loss": float(history["loss"][-1]) if history["loss"] else None})
     api.save(out, params, {"format": "jsoft-pose-ae-1", "config": config._asdict(), "fps_source": 120.0})
     (run_dir / "figures").mkdir(exist_ok=True)
-    figure(params, body, held, config, run_dir / "figures" / "pose_normalisation.png", p["figure_frames"])
+    figure(params, body, held, run_dir / "figures" / "pose_normalisation.png", p["figure_frames"])
     update_metrics(run_dir, "pose", result)
     print(f"pose: mesh error {result['mesh_error_mm']:.1f} mm on {result['poses']} held-out poses "
           f"({result['train_poses']} training poses, {t_train.s:.0f} s)")
