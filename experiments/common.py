@@ -103,17 +103,11 @@ def repo_root() -> Path:
 
 
 def mocap_folder(value: str | None = None) -> Path:
-    """Folder of BVH clips: the config's value, $JSOFT_MOCAP, or the CMU clips shipped in jsoft/motion/clips."""
-    candidates = [value] if value else []
-    import jsoft.motion
+    """Folder of BVH clips: the config's value, $JSOFT_MOCAP, or the CMU clips shipped in jsoft/motion/clips
+    (`jsoft.motion.clips_folder`: a named folder without clips is an error, not a fall-back)."""
+    from jsoft.motion import clips_folder
 
-    candidates += [os.environ.get("JSOFT_MOCAP"), Path(jsoft.motion.__file__).parent / "clips",
-                   repo_root().parent / "shared" / "mocap" / "cmu"]
-    for c in candidates:
-        if c and Path(c).is_dir() and any(Path(c).glob("*.bvh*")):
-            return Path(c)
-    raise InputError(value or "mocap", "no folder of BVH clips found",
-                     "a folder given by the config or $JSOFT_MOCAP, or ../shared/mocap/cmu")
+    return clips_folder(value)
 
 
 def clip_files(folder: Path, names=None) -> list[Path]:

@@ -12,9 +12,8 @@ import yaml
 
 from jsoft.body import default, joints
 from jsoft.data.store import write_fit, write_splits, write_truth
-from jsoft.motion import load_bvh, resample, retarget
+from jsoft.motion import SHIPPED_CLIPS, load_bvh, resample, retarget
 
-CLIPS = Path(__file__).resolve().parents[1] / "jsoft" / "motion" / "clips"
 SUBJECTS = {"s0": ("02_01", "09_01"), "s1": ("09_02", "07_01"), "s2": ("02_03", "09_05"), "t0": ("09_06", "02_02")}
 
 
@@ -46,7 +45,7 @@ def make_run(folder, frames: int = 48, seed: int = 0, extra_config: dict | None 
         beta = np.zeros(body.num_betas, np.float32)
         beta[:2] = rng.normal(size=2)
         for i, clip in enumerate(clips):
-            theta, trans, fps = retarget(load_bvh(CLIPS / f"{clip}.bvh.gz"), body, beta)
+            theta, trans, fps = retarget(load_bvh(SHIPPED_CLIPS / f"{clip}.bvh.gz"), body, beta)
             theta, trans = resample(theta, trans, fps, 60.0)
             theta, trans = theta[:frames], trans[:frames]
             off = _soft(body, theta, trans, 60.0, beta, rng)

@@ -324,7 +324,7 @@ def test_export_stage_writes_all_formats(tmp_path, toy):
     np.testing.assert_allclose(frames, pc2, atol=1e-5)
     # The same numbers as the public API: animate the model on the same motion.
     params, _ = jsoft.load(run / "model.msgpack")
-    from jsoft.viz.viewer import read_motion
+    from jsoft.motion import read_motion
 
     theta, trans = read_motion(clip, toy)
     beta = np.zeros(toy.num_betas, np.float32)

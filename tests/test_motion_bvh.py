@@ -1,24 +1,15 @@
-import os
+"""The BVH reader on small hand-written files and on the 28 CMU clips shipped in jsoft/motion/clips,
+and the clip sources (clip names, folders, $JSOFT_MOCAP)."""
+import gzip
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from jsoft import motion
 from jsoft.errors import InputError
-from jsoft.motion import CMU_UNIT, forward_kinematics, global_transforms, load_bvh
+from jsoft.motion import CMU_UNIT, SHIPPED_CLIPS, forward_kinematics, global_transforms, load_bvh
 from jsoft.motion.bvh import snap_fps
-
-
-def shared_dir() -> Path | None:
-    for cand in (os.environ.get("JSOFT_SHARED"), Path(__file__).resolve().parents[1] / ".." / "shared"):
-        if cand and (Path(cand) / "mocap" / "cmu").is_dir():
-            return Path(cand)
-    return None
-
-
-SHARED = shared_dir()
-needs_shared = pytest.mark.skipif(SHARED is None, reason="../shared/mocap/cmu not available (set JSOFT_SHARED)")
 
 # A small hierarchy exercising the format: position channels on a non-root joint, per-joint channel
 # orders, a joint without channels, End Sites, tabs and trailing spaces, CRLF line ends, ".0333333".
@@ -159,9 +150,8 @@ def test_missing_file():
         load_bvh("/nonexistent/clip.bvh")
 
 
-@needs_shared
-def test_every_shared_clip_loads_fast_and_as_documented():
-    clips = sorted((SHARED / "mocap" / "cmu").glob("*.bvh"))
+def test_every_shipped_clip_loads_fast_and_as_documented():
+    clips = sorted(SHIPPED_CLIPS.glob("*.bvh.gz"))
     assert len(clips) == 28
     t0 = time.perf_counter()
     motions = [load_bvh(p) for p in clips]
@@ -179,3 +169,48 @@ def test_every_shared_clip_loads_fast_and_as_documented():
     leg = p[0, 1] - p[m.joint_index("LeftFoot"), 1]
     assert leg == pytest.approx(0.928, abs=0.005)
     assert 0.8 < m.root_positions[1, 1] < 1.1
+
+
+def test_gzipped_and_plain_clip_read_the_same(tmp_path):
+    plain = tmp_path / "09_10.bvh"
+    plain.write_bytes(gzip.decompress((SHIPPED_CLIPS / "09_10.bvh.gz").read_bytes()))
+    a, b = load_bvh(plain), load_bvh(SHIPPED_CLIPS / "09_10.bvh.gz")
+    assert a.name == b.name == "09_10"
+    np.testing.assert_array_equal(a.data, b.data)
+    np.testing.assert_array_equal(a.rotations, b.rotations)
+
+
+def test_clip_names_and_folder_listings(tmp_path):
+    assert [motion.clip_name(n) for n in ("a/09_10.bvh.gz", "09_10.BVH", "s/seq_poses.npz", "x.txt")] == \
+        ["09_10", "09_10", "seq_poses", "x"]
+    (tmp_path / "b.bvh").write_text("x")
+    (tmp_path / "a.bvh.gz").write_bytes(b"x")
+    (tmp_path / "c.npz").write_bytes(b"x")
+    (tmp_path / "notes.txt").write_text("x")
+    assert [p.name for p in motion.clip_files(tmp_path)] == ["a.bvh.gz", "b.bvh"]
+    every = motion.clip_files(tmp_path, suffixes=motion.CLIP_SUFFIXES)
+    assert [p.name for p in every] == ["a.bvh.gz", "b.bvh", "c.npz"]
+    assert [p.name for p in motion.clip_files(tmp_path, ["b", "a"])] == ["b.bvh", "a.bvh.gz"]
+    with pytest.raises(InputError, match="no clip named zz"):
+        motion.clip_files(tmp_path, ["zz"])
+
+
+def test_clips_folder_defaults_to_the_shipped_clips_and_is_overridden(tmp_path, monkeypatch):
+    monkeypatch.delenv("JSOFT_MOCAP", raising=False)
+    assert motion.clips_folder() == SHIPPED_CLIPS and motion.clips_folder(None) == SHIPPED_CLIPS
+    assert motion.find_clip("09_10") == SHIPPED_CLIPS / "09_10.bvh.gz"
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "09_10.bvh").write_text("x")
+    monkeypatch.setenv("JSOFT_MOCAP", str(mine))
+    assert motion.clips_folder() == mine and motion.find_clip("09_10") == mine / "09_10.bvh"
+    assert motion.clips_folder(SHIPPED_CLIPS) == SHIPPED_CLIPS  # a config / command-line folder wins
+    # A folder that is named but holds no clips is an error, never a silent fall-back to other clips.
+    with pytest.raises(InputError, match="no such folder"):
+        motion.clips_folder(tmp_path / "missing")
+    (tmp_path / "empty").mkdir()
+    monkeypatch.setenv("JSOFT_MOCAP", str(tmp_path / "empty"))
+    with pytest.raises(InputError, match=r"JSOFT_MOCAP=.*empty: no \.bvh / \.bvh\.gz clips"):
+        motion.clips_folder()
+    with pytest.raises(InputError, match="no such motion file"):
+        motion.find_clip(tmp_path / "nothing.bvh")

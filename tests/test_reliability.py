@@ -28,11 +28,11 @@ import jsoft
 import resumable_run
 from jsoft import checkpoint, train
 from jsoft.errors import InputError, NumericalError
+from jsoft.motion import SHIPPED_CLIPS
 from smpl_files import write_smpl_pkl
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = Path(__file__).with_name("resumable_run.py")
-CLIPS = ROOT / "jsoft" / "motion" / "clips"
 ENV = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
 WAIT_S = 180  # generous: the machine may be busy; only a broken run takes this long
 
@@ -47,7 +47,7 @@ def _cli_cases(tmp: Path) -> dict:
     write_smpl_pkl(tmp / "model.pkl")
     (tmp / "cut.pkl").write_bytes((tmp / "model.pkl").read_bytes()[:3000])
     (tmp / "bad_body.yaml").write_text(f"name: x\nbody: {tmp / 'cut.pkl'}\n")
-    (tmp / "cut.bvh.gz").write_bytes((CLIPS / "01_01.bvh.gz").read_bytes()[:5000])
+    (tmp / "cut.bvh.gz").write_bytes((SHIPPED_CLIPS / "01_01.bvh.gz").read_bytes()[:5000])
     np.savez(tmp / "seq_poses.npz", poses=np.zeros((5, 150)), trans=np.zeros((5, 3)), mocap_framerate=np.array(60.0))
     run = tmp / "run_model"
     run.mkdir()
@@ -66,7 +66,7 @@ def _cli_cases(tmp: Path) -> dict:
         "truncated SMPL pickle": (["pose", "--config", str(tmp / "bad_body.yaml"), "--out", out], "cut.pkl: not a readable SMPL pickle"),
         "truncated BVH": (["motion", "--clip", str(tmp / "cut.bvh.gz"), "--out", out], "cut.bvh.gz: damaged gzip data"),
         "AMASS of the wrong width": (["motion", "--clip", str(tmp / "seq_poses.npz"), "--out", out], "poses has 150 columns"),
-        "corrupted model": (["export", "--run", str(run), "--motion", str(CLIPS / "02_01.bvh.gz"), "--out", out],
+        "corrupted model": (["export", "--run", str(run), "--motion", str(SHIPPED_CLIPS / "02_01.bvh.gz"), "--out", out],
                             "checksum mismatch"),
         "stage before its input stage": (["regress", "--config", quick, "--out", str(order)],
                                          "run `python -m experiments.run fit` first"),
@@ -292,7 +292,7 @@ def _long_motion(body, frames: int):
 
     clips = []
     for name in ("01_01", "05_02", "02_01", "07_01"):
-        theta, trans, fps = retarget(load_bvh(CLIPS / f"{name}.bvh.gz"), body)
+        theta, trans, fps = retarget(load_bvh(SHIPPED_CLIPS / f"{name}.bvh.gz"), body)
         theta, trans = resample(theta, trans, fps, 60.0)
         clips.append((np.asarray(theta, np.float32), np.asarray(trans, np.float32)))
     thetas, transes, end, total, i = [], [], None, 0, 0

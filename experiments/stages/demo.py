@@ -16,10 +16,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", default="127.0.0.1",
                         help="address to listen on (default: %(default)s: this machine only)")
     parser.add_argument("--clips", default=None,
-                        help="folder of motion clips (.bvh, AMASS .npz, theta/trans/fps .npz);"
-                             " default: shared/mocap/cmu")
+                        help="folder of motion clips (.bvh, .bvh.gz, AMASS .npz, theta/trans/fps .npz);"
+                             " default: $JSOFT_MOCAP, else the CMU clips shipped in jsoft/motion/clips")
     parser.add_argument("--clip", default=None,
-                        help="clip to start with (file name without extension; default: the first)")
+                        help="clip to start with (file name without .bvh / .bvh.gz / .npz; default: the first)")
     parser.add_argument("--sliders", type=int, default=4, help="shape parameters with a slider (default: %(default)s)")
     parser.add_argument("--max-frames", type=int, default=None, help="play only the first N frames of each clip")
     parser.add_argument("--bench", type=int, default=0, metavar="N",
@@ -28,19 +28,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from experiments.stages.export import load_run
+    from jsoft import motion
     from jsoft.viz import viewer
 
     params, _, body = load_run(Path(args.run))
-    folder = Path(args.clips) if args.clips else viewer.default_clip_folder()
-    if folder is None:
-        raise InputError(None, "no motion clips found", "--clips FOLDER (or shared/mocap/cmu beside the repository)")
-    paths = {p.stem: p for p in viewer.clip_files(folder)}
-    if not paths:
-        raise InputError(folder, "no .bvh or .npz clips in the folder", "motion clips")
+    folder = motion.clips_folder(args.clips, motion.CLIP_SUFFIXES)  # --clips, $JSOFT_MOCAP or the shipped clips
+    paths = {motion.clip_name(p): p for p in motion.clip_files(folder, suffixes=motion.CLIP_SUFFIXES)}
     first = args.clip or next(iter(paths))
     if first not in paths:
         raise InputError(folder, f"no clip named {first!r}", f"one of {', '.join(list(paths)[:8])} ...")
-    clip = viewer.load_clip(paths[first], body, params, args.max_frames)
+    clip = viewer.load_clip(paths[first], body, max_frames=args.max_frames)
     if args.bench:
         result = viewer.benchmark(params, body, clip, args.bench)
         print(json.dumps({"clip": clip.name, **result}))

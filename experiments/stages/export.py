@@ -14,7 +14,9 @@ FORMATS = ("ply", "obj", "pc2", "glb")
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--run", required=True, help="run folder with model.msgpack (and config.yaml for its body)")
-    parser.add_argument("--motion", required=True, help="motion clip: BVH, AMASS .npz, or a .npz of theta/trans/fps")
+    parser.add_argument("--motion", required=True,
+                        help="motion clip: BVH (.bvh, .bvh.gz), AMASS .npz, a .npz of theta/trans/fps, or a clip"
+                             " name such as 02_01 ($JSOFT_MOCAP or the clips shipped in jsoft/motion/clips)")
     parser.add_argument("--beta", default=None, help="shape parameters b0,b1,... (the rest are 0; default: the mean shape);"
                              " write --beta=-1,2 when the first is negative")
     parser.add_argument("--out", required=True, help="output folder")
@@ -78,10 +80,13 @@ def run(args: argparse.Namespace) -> int:
     import jax.numpy as jnp
 
     import jsoft
+    from jsoft import motion
     from jsoft.body import shaped
     from jsoft.files import write_json
+    from jsoft.progress import progress_bar
     from jsoft.viz import export as E
-    from jsoft.viz.viewer import FPS, read_motion
+
+    fps = motion.PIPELINE_FPS
 
     formats = [f for f in args.formats.split(",") if f]
     unknown = sorted(set(formats) - set(FORMATS))
@@ -90,10 +95,16 @@ def run(args: argparse.Namespace) -> int:
     if args.frames is not None and args.frames < 1:
         raise InputError(None, f"--frames {args.frames}", "at least 1")
     t0 = time.perf_counter()
+
+    def say(done: str) -> None:
+        print(f"{done} ({time.perf_counter() - t0:.0f} s)", flush=True)
+
     params, meta, body = load_run(Path(args.run))
     beta = parse_beta(args.beta, body.num_betas)
-    theta, trans = read_motion(args.motion, body, beta, FPS, args.frames)
-    name = args.name or Path(args.motion).stem
+    clip = motion.find_clip(args.motion)
+    theta, trans = motion.read_motion(clip, body, beta, fps, args.frames)
+    name = args.name or motion.clip_name(clip)
+    say(f"{name}: {len(theta)} frames at {fps:g} fps on the body, shape {args.beta or 'mean'}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
@@ -101,9 +112,10 @@ def run(args: argparse.Namespace) -> int:
     if args.no_soft:
         offsets = np.zeros((len(theta), body.num_vertices, 3), np.float32)
     else:
-        gamma = jax.jit(jsoft.descriptor, static_argnums=3)(params, jnp.asarray(theta), jnp.asarray(trans), FPS)
+        gamma = jax.jit(jsoft.descriptor, static_argnums=3)(params, jnp.asarray(theta), jnp.asarray(trans), fps)
         offsets = np.asarray(jax.jit(jsoft.apply)(params, gamma, jnp.asarray(beta)))
     verts = posed(body, beta, theta, trans, offsets)
+    say("soft tissue and skinning done")
     faces = np.asarray(body.faces)
     rest = np.asarray(shaped(body, jnp.asarray(beta)))
     vmax = E.robust_max(offsets)
@@ -112,9 +124,13 @@ def run(args: argparse.Namespace) -> int:
         for fmt in ("ply", "obj"):
             if fmt in formats:
                 colours = E.offset_colors(offsets, vmax) if fmt == "ply" else None
-                paths = E.write_sequence(out / f"{name}_{fmt}", verts, faces, colours, fmt=fmt, prefix=name)
+                bar = progress_bar(len(verts), f"{name}: {fmt} sequence", unit="frame")  # a line every 30 s in a log
+                paths = E.write_sequence(out / f"{name}_{fmt}", verts, faces, colours, fmt=fmt, prefix=name,
+                                         progress=lambda n, bar=bar: bar.update(1))
+                bar.close()
                 files[f"{fmt}_sequence"] = {"folder": f"{name}_{fmt}", "files": len(paths),
                                             "bytes": sum(p.stat().st_size for p in paths)}
+                say(f"{fmt} sequence written")
     if "pc2" in formats:
         E.write_obj(out / f"{name}_rest.obj", rest, faces, name=name,
                     comment="rest mesh (shaped, unposed) for the point cache; keep the vertex order")
@@ -122,12 +138,12 @@ def run(args: argparse.Namespace) -> int:
         files["pc2"] = {"file": f"{name}.pc2", "bytes": (out / f"{name}.pc2").stat().st_size,
                         "rest_obj": f"{name}_rest.obj"}
     if "glb" in formats:
-        E.write_glb(out / f"{name}.glb", verts, faces, FPS, normals=args.gltf_normals == "on", name=name,
+        E.write_glb(out / f"{name}.glb", verts, faces, fps, normals=args.gltf_normals == "on", name=name,
                     extras={"motion": str(args.motion), "beta": beta.tolist()})
         files["glb"] = {"file": f"{name}.glb", "bytes": (out / f"{name}.glb").stat().st_size,
                         "chunks": int(np.ceil(max(len(verts) - 1, 1) / E.MAX_TARGETS))}
-    info = {"motion": str(args.motion), "run": str(args.run), "frames": int(len(verts)), "fps": FPS,
-            "seconds": len(verts) / FPS, "vertices": int(body.num_vertices), "beta": beta.tolist(),
+    info = {"motion": str(args.motion), "run": str(args.run), "frames": int(len(verts)), "fps": fps,
+            "seconds": len(verts) / fps, "vertices": int(body.num_vertices), "beta": beta.tolist(),
             "soft_tissue": not args.no_soft, "units": "m", "up": "+y", "forward": "+z",
             "colour": {"quantity": "|offset| (rest space)", "map": "viridis", "min_m": 0.0, "max_m": vmax},
             "offset_mm": {"mean": 1000 * float(np.linalg.norm(offsets, axis=-1).mean()),
@@ -135,24 +151,17 @@ def run(args: argparse.Namespace) -> int:
             "files": files, "model_meta": {k: v for k, v in meta.items() if isinstance(v, (str, int, float, bool))}}
     write_json(out / "export.json", info)
     sizes = ", ".join(f"{k} {v['bytes'] / 1e6:.1f} MB" for k, v in files.items())
-    print(f"exported {len(verts)} frames ({len(verts) / FPS:.1f} s at {FPS:g} fps) of {name} to {out}: {sizes} "
+    print(f"exported {len(verts)} frames ({len(verts) / fps:.1f} s at {fps:g} fps) of {name} to {out}: {sizes} "
           f"in {time.perf_counter() - t0:.1f} s")
     return 0
 
 
 def posed(body, beta, theta, trans, offsets, chunk: int = 256) -> np.ndarray:
-    """skin(body, beta, theta, trans, offsets) -> (T, V, 3), in chunks of frames (one compile per chunk size)."""
+    """skin(body, beta, theta, trans, offsets) -> (T, V, 3), in chunks of frames (one compile)."""
     import jax
 
     from jsoft.body import skin
+    from jsoft.chunks import chunked_map
 
-    fn = jax.jit(lambda b, th, tr, off: skin(body, b, th, tr, off))
-    out = []
-    for s in range(0, len(theta), chunk):
-        th, tr, off = theta[s:s + chunk], trans[s:s + chunk], offsets[s:s + chunk]
-        n = len(th)
-        if n < chunk and len(theta) > chunk:  # pad the last chunk to the compiled size
-            pad = chunk - n
-            th, tr, off = (np.concatenate([a, np.repeat(a[-1:], pad, 0)]) for a in (th, tr, off))
-        out.append(np.asarray(fn(beta, th, tr, off))[:n])
-    return np.concatenate(out).astype(np.float32)
+    fn = jax.jit(lambda th, tr, off: skin(body, beta, th, tr, off))
+    return chunked_map(fn, theta, trans, offsets, chunk=chunk).astype(np.float32)

@@ -1,6 +1,7 @@
 """Preview a motion clip (BVH or AMASS .npz) on the body: retarget, resample to 60 fps, render a PNG strip and GIF.
 
-    python -m experiments.run motion --clip ../shared/mocap/cmu/09_10.bvh --render --out runs/preview
+    python -m experiments.run motion --clip jsoft/motion/clips/09_10.bvh.gz --render --out runs/preview
+    python -m experiments.run motion --clip 09_10       # a clip name: looked up in $JSOFT_MOCAP or the shipped clips
 
 Writes to FOLDER (default runs/motion/<clip>): `motion.npz` (theta, trans, fps = 60, joint names, the
 conversion record as JSON), `summary.json` (frames, duration, root speed, foot heights), and with
@@ -18,7 +19,9 @@ import numpy as np
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--clip", required=True, help="a .bvh clip or an AMASS .npz sequence")
+    parser.add_argument("--clip", required=True,
+                        help="a .bvh / .bvh.gz clip, an AMASS .npz sequence, or a clip name such as 09_10"
+                             " ($JSOFT_MOCAP or the clips shipped in jsoft/motion/clips)")
     parser.add_argument("--body", default="default", help="'default' (embedded CC0 body) or a body model file")
     parser.add_argument("--out", default=None, help="output folder (default runs/motion/<clip name>)")
     parser.add_argument("--render", action="store_true", help="also write strip.png and clip.gif")
@@ -35,19 +38,10 @@ def skin_frames(body, beta, theta, trans, chunk: int = 32) -> np.ndarray:
     import jax
 
     import jsoft.body as jb
+    from jsoft.chunks import chunked_map
 
     f = jax.jit(lambda th, tr: jb.skin(body, beta, th, tr))
-    theta = np.asarray(theta, np.float32)
-    trans = np.asarray(trans, np.float32)
-    out = []
-    for s in range(0, len(theta), chunk):
-        th, tr = theta[s:s + chunk], trans[s:s + chunk]
-        n = len(th)
-        if n < chunk:
-            th = np.concatenate([th, np.repeat(th[-1:], chunk - n, 0)])
-            tr = np.concatenate([tr, np.repeat(tr[-1:], chunk - n, 0)])
-        out.append(np.asarray(f(th, tr))[:n])
-    return np.concatenate(out) if out else np.zeros((0, body.num_vertices, 3), np.float32)
+    return chunked_map(f, np.asarray(theta, np.float32), np.asarray(trans, np.float32), chunk=chunk)
 
 
 def side_colors(body) -> np.ndarray:
@@ -115,38 +109,40 @@ def motion_summary(body, beta, theta, trans, fps, verts=None) -> dict:
 def run(args: argparse.Namespace) -> int:
     import jsoft.body as jb
     from jsoft import motion as jm
-    from jsoft.files import save_npz, write_text
+    from jsoft.files import save_npz, to_jsonable, write_json
 
-    clip = Path(args.clip)
+    clip = jm.find_clip(args.clip)
     body = jb.default() if args.body == "default" else jb.load(args.body)
     beta = np.zeros(body.num_betas, np.float32)
-    if clip.suffix.lower() == ".npz":
-        src = jm.load_amass(clip, body=body if body.num_joints == 24 else None)
-    else:
-        src = jm.load_bvh(clip)
+    # An AMASS sequence is turned Y up about the pelvis of a 24-joint SMPL body, when that is the body.
+    src = jm.load(clip) if jm.is_bvh(clip) else jm.load(clip, body=body if body.num_joints == 24 else None)
     r = jm.retarget(src, body)
     theta, trans = jm.resample(r.theta, r.trans, r.fps, args.fps)
+    print(f"{jm.clip_name(clip)}: retargeted {len(r.theta)} frames at {r.fps:g} fps, {len(theta)} at {args.fps:g}",
+          flush=True)
     t0 = int(round(args.start * args.fps))
     t1 = len(theta) if args.seconds is None else min(len(theta), t0 + int(round(args.seconds * args.fps)) + 1)
     theta, trans = theta[t0:t1], trans[t0:t1]
     if len(theta) == 0:
         print(f"{clip}: nothing to preview in the chosen time range")
         return 1
-    name = clip.name[: -len(clip.suffix)] if clip.suffix else clip.name
+    name = jm.clip_name(clip)
     out = Path(args.out) if args.out else Path("runs") / "motion" / name
     out.mkdir(parents=True, exist_ok=True)
     save_npz(out / "motion.npz", {"theta": theta, "trans": trans, "fps": np.float64(args.fps),
-                                  "joint_names": np.array(r.joint_names), "meta": np.asarray(json.dumps(r.meta, default=str))})
+                                  "joint_names": np.array(r.joint_names),
+                                  "meta": np.asarray(json.dumps(to_jsonable(r.meta, default=str)))})
 
     verts = skin_frames(body, beta, theta, trans)
     summary = motion_summary(body, beta, theta, trans, args.fps, verts)
     summary["retarget"] = r.meta
-    write_text(out / "summary.json", json.dumps(summary, indent=2, default=str))
+    write_json(out / "summary.json", to_jsonable(summary, default=str))
     print(f"{name}: {summary['frames']} frames at {args.fps:g} fps ({summary['duration_s']:.2f} s), "
           f"root speed mean {summary['root_speed_mean_m_s']:.2f} / max {summary['root_speed_max_m_s']:.2f} m/s, "
           f"lowest vertex p5 {summary['lowest_vertex_p5_m'] * 100:.1f} cm, min {summary['lowest_vertex_min_m'] * 100:.1f} cm")
 
     if args.render:
+        from jsoft.progress import progress_bar
         from jsoft.viz.render import save_gif, save_png, tile
 
         colors = side_colors(body)
@@ -154,15 +150,22 @@ def run(args: argparse.Namespace) -> int:
         root = np.asarray(jb.joints(body, beta))[0] + trans  # posed pelvis per frame
         yaw_side, yaw_front = travel_yaw(trans)
         idx = np.linspace(0, len(theta) - 1, max(1, args.frames)).round().astype(int)
-        side = [render_frame(verts[i], faces, colors, root[i], yaw_side, args.size) for i in idx]
-        front = [render_frame(verts[i], faces, colors, root[i], yaw_front, args.size) for i in idx]
+        step = max(1, int(round(args.fps / args.gif_fps)))
+        views = [(i, yaw_side) for i in idx] + [(i, yaw_front) for i in idx] + \
+                [(i, yaw_side) for i in range(0, len(theta), step)]
+        gif_frames = len(views) - 2 * len(idx)
+        bar = progress_bar(len(views) + gif_frames, f"{name}: render, encode GIF", unit="image")
+        images = []
+        for i, yaw in views:
+            images.append(render_frame(verts[i], faces, colors, root[i], yaw, args.size))
+            bar.update(1)
+        strip_views, gif = images[:2 * len(idx)], images[2 * len(idx):]
         labels = [f"t={i / args.fps:.2f}s" for i in idx] + [""] * len(idx)
-        strip = tile(side + front, labels=labels, cols=len(idx),
+        strip = tile(strip_views, labels=labels, cols=len(idx),
                      title=f"{name} on {body.info.get('name', 'body')}: side (travel to the right) / facing the heading")
         save_png(out / "strip.png", strip)
-        step = max(1, int(round(args.fps / args.gif_fps)))
-        gif = [render_frame(verts[i], faces, colors, root[i], yaw_side, args.size) for i in range(0, len(theta), step)]
-        save_gif(out / "clip.gif", gif, args.fps / step)
+        save_gif(out / "clip.gif", gif, args.fps / step, progress=lambda n: bar.update(1))
+        bar.close()
         print(f"wrote {out / 'strip.png'} and {out / 'clip.gif'} ({len(gif)} frames)")
     print(f"wrote {out / 'motion.npz'} and {out / 'summary.json'}")
     return 0

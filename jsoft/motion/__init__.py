@@ -1,12 +1,14 @@
 """Motion input: BVH and AMASS readers, retargeting onto a body's rig, resampling by time, filtering, mirroring.
 
-    clip = load_bvh("09_10.bvh")                                # BVHMotion, metres, Y up, 120 fps
+    clip = load_bvh(find_clip("09_10"))                         # BVHMotion, metres, Y up, 120 fps
     theta, trans, fps = retarget(clip, jsoft.body.default())    # (T, K, 3), (T, 3), 120.0
     theta, trans = resample(theta, trans, fps, 60)              # the pipeline's 60 fps
     theta_m, trans_m = mirror(theta, trans, body)               # left-right augmentation
 
 Everything leaves this package in the pipeline's conventions (metres, Y up, +Z forward, the body's
-axis-angle joint rotations); what was converted is recorded in each result's `meta`.
+axis-angle joint rotations); what was converted is recorded in each result's `meta`. Clips are found
+by name in `clips_folder()` ($JSOFT_MOCAP, else the 28 CMU clips shipped in jsoft/motion/clips, see
+its README.md); file layouts are described in docs/formats.md.
 """
 from jsoft.motion.amass import (
     PELVIS_APPROX,
@@ -28,20 +30,18 @@ from jsoft.motion.resample import (
     resample_times,
 )
 from jsoft.motion.retarget import Retargeted, is_synthetic_tpose, retarget, retarget_bvh, retarget_smpl
-
-
-def load(path, **kwargs):
-    """A BVH (`.bvh`) or AMASS (`.npz`) file, by extension: `load_bvh` or `load_amass` with kwargs."""
-    from pathlib import Path
-
-    from jsoft.errors import InputError
-
-    name = Path(path).name.lower()
-    if name.endswith((".bvh", ".bvh.gz")):  # the shipped clips are gzipped
-        return load_bvh(path, **kwargs)
-    if name.endswith(".npz"):
-        return load_amass(path, **kwargs)
-    raise InputError(path, f"unknown motion file type {Path(path).suffix.lower()!r}", ".bvh, .bvh.gz or an AMASS .npz")
+from jsoft.motion.sources import (
+    BVH_SUFFIXES,
+    CLIP_SUFFIXES,
+    SHIPPED_CLIPS,
+    clip_files,
+    clip_name,
+    clips_folder,
+    find_clip,
+    is_bvh,
+    load,
+    read_motion,
+)
 
 
 __all__ = [
@@ -49,4 +49,6 @@ __all__ = [
     "forward_kinematics", "global_transforms", "retarget", "retarget_bvh", "retarget_smpl", "is_synthetic_tpose",
     "resample", "resample_times", "interpolate", "lowpass", "lowpass_rotations", "mirror", "mirror_joint_map",
     "to_smpl24", "z_up_to_y_up", "CMU_UNIT", "PELVIS_APPROX", "PIPELINE_FPS",
+    "SHIPPED_CLIPS", "BVH_SUFFIXES", "CLIP_SUFFIXES", "clip_name", "clip_files", "clips_folder", "find_clip",
+    "is_bvh", "read_motion",
 ]

@@ -3,11 +3,12 @@
     seq = load_amass("01_01_poses.npz", body=smpl_body)   # theta (T,24,3), trans (T,3), Y up
     seqs = load_amass_folder("CMU/01")                    # every sequence, shape.npz skipped
 
-Facts handled (see ../shared/notes/formats.md section 3): the frame rate key is `mocap_framerate`
-(SMPL+H G) or `mocap_frame_rate` (SMPL-X G), float or int; `gender` is a str or a bytes 0-d array;
-`poses` is (T, 156) SMPL+H = root 3 + body 63 + left hand 45 + right hand 45, (T, 165) SMPL-X =
-root + body + jaw + 2 eyes + hands, or (T, 72) SMPL. SMPL's joints 22 and 23 (left/right hand) are
-taken from the first finger joint of each hand (SMPL+H joints 22 and 37, "index1") or set to zero.
+Facts handled (the layouts, and where each was checked: docs/formats.md, section 2): the frame rate
+key is `mocap_framerate` (SMPL+H G) or `mocap_frame_rate` (SMPL-X G), float or int; `gender` is a str
+or a bytes 0-d array; `poses` is (T, 156) SMPL+H = root 3 + body 63 + left hand 45 + right hand 45,
+(T, 165) SMPL-X = root + body + jaw + 2 eyes + hands, or (T, 72) SMPL. SMPL's joints 22 and 23
+(left/right hand) are taken from the first finger joint of each hand (SMPL+H joints 22 and 37,
+"index1") or set to zero.
 
 Axes: AMASS worlds are Z up (the floor is the XY plane). We are Y up, so every frame is turned by
 C = Rx(-90 deg), which maps (x, y, z) -> (x, z, -y). SMPL's root rotation pivots about the pelvis
@@ -28,6 +29,7 @@ import numpy as np
 
 from jsoft.errors import InputError
 from jsoft.files import read_npz
+from jsoft.motion.sources import clip_name
 
 # Rough pelvis position J0 (m) of SMPL's mean shapes in SMPL's own frame; only used when the caller
 # gives neither a body nor a pelvis. Rounded, approximate: pass the real one for exact results.
@@ -193,8 +195,7 @@ def load_amass(path: str | os.PathLike, body=None, pelvis=None, hands: str = "in
         meta.update(axes="Z up -> Y up: Rx(-90 deg) about the pelvis", pivot=how, pelvis=[float(x) for x in j0])
     else:
         meta.update(axes="kept as stored (Y up)")
-    name = Path(path).name[: -len(".npz")]
-    return SMPLMotion(name=name, path=path, theta=theta.astype(np.float32), trans=trans.astype(np.float32),
+    return SMPLMotion(name=clip_name(path), path=path, theta=theta.astype(np.float32), trans=trans.astype(np.float32),
                       betas=betas.astype(np.float32), gender=gender, fps=fps, meta=meta)
 
 

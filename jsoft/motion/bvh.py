@@ -1,6 +1,6 @@
 """BVH motion files: a reader for any hierarchy, and forward kinematics to world joint positions.
 
-    motion = load_bvh("01_01.bvh")          # CMU units detected and converted to metres
+    motion = load_bvh("01_01.bvh.gz")       # CMU units detected and converted to metres; gzip or plain text
     xyz = forward_kinematics(motion)         # (T, J, 3) world joint positions, metres, Y up
 
 What the reader accepts: ROOT / JOINT / End Site blocks in any nesting, per-joint channel lists in any
@@ -23,13 +23,13 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from pathlib import Path
 
 import numpy as np
 
+from jsoft.chunks import framewise
 from jsoft.errors import InputError, describe
 from jsoft.files import read_bytes
-from jsoft.chunks import framewise
+from jsoft.motion.sources import clip_name
 
 # One CMU ASF length unit in metres: (1 / 0.45) inch (CMU mocap FAQ).
 CMU_UNIT = (1.0 / 0.45) * 2.54 / 100.0  # 0.056444...
@@ -411,7 +411,7 @@ def detect_unit_scale(joint_names, offsets_raw: np.ndarray, parents) -> tuple[fl
 
 
 def load_bvh(path: str | os.PathLike, unit_scale: float | None = None, up: str = "y") -> BVHMotion:
-    """Read a BVH file.
+    """Read a BVH file, plain text or gzip-compressed (the shipped clips are `.bvh.gz`).
 
     unit_scale: metres per file unit; None detects it (CMU-MB skeletons: 0.056444; otherwise a guess
       from the skeleton's size) and records what was done in `meta["units"]`.
@@ -493,7 +493,7 @@ def load_bvh(path: str | os.PathLike, unit_scale: float | None = None, up: str =
         "position_channels": "added to OFFSET", "angles": "degrees in file, matrices R = R_a R_b R_c",
     }
     return BVHMotion(
-        name=Path(path).stem, path=path, joint_names=names, parents=parents,
+        name=clip_name(path), path=path, joint_names=names, parents=parents,
         channels=tuple(j["channels"] for j in joints), rotation_orders=orders,
         offsets=(offsets_raw * scale).astype(np.float32), rotations=rot, translations=trans.astype(np.float32),
         data=data, end_parents=tuple(p for p, _ in ends),

@@ -32,12 +32,13 @@ from __future__ import annotations
 
 import json
 import struct
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 
-from jsoft.files import write_bytes
 from jsoft.errors import InputError
+from jsoft.files import write_bytes
 
 MAX_TARGETS = 255  # morph targets per glTF mesh: WebGL 2 guarantees 256 texture-array layers
 PC2_MAGIC = b"POINTCACHE2\0"
@@ -249,9 +250,10 @@ def read_ply(path) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     return vert["xyz"].copy(), face["idx"].astype(np.int32), (vert["rgb"].copy() if has_rgb else None)
 
 
-def write_sequence(folder, vertices, faces, colors=None, *, fmt: str = "ply", prefix: str = "frame") -> list[Path]:
+def write_sequence(folder, vertices, faces, colors=None, *, fmt: str = "ply", prefix: str = "frame",
+                   progress: Callable[[int], None] | None = None) -> list[Path]:
     """One mesh file per frame, `folder/{prefix}_{t:05d}.{fmt}`: vertices (T, V, 3), optional uint8
-    colours (T, V, 3) (PLY only). Returns the paths in frame order."""
+    colours (T, V, 3) (PLY only). Returns the paths in frame order; progress(n) after each frame written."""
     v = _vertices(vertices, str(folder), ndim=3)
     f = _faces(faces, v.shape[1], str(folder))
     if fmt not in ("ply", "obj"):
@@ -266,6 +268,8 @@ def write_sequence(folder, vertices, faces, colors=None, *, fmt: str = "ply", pr
         else:
             write_obj(path, v[t], f, name=f"{prefix}_{t:05d}")
         paths.append(path)
+        if progress is not None:
+            progress(t + 1)
     return paths
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import io
 import os
+from collections.abc import Callable
 
 import numpy as np
 
@@ -221,11 +222,18 @@ def save_figure(path, fig, **kwargs) -> None:
     write_bytes(path, buf.getvalue())
 
 
-def save_gif(path, frames, fps: float) -> None:
-    """Write uint8 (H, W, 3) frames as a looping GIF at fps, atomically."""
+def save_gif(path, frames, fps: float, progress: Callable[[int], None] | None = None) -> None:
+    """Write uint8 (H, W, 3) frames as a looping GIF at fps, atomically; progress(n) as frame n goes to
+    the encoder (Pillow converts the frames one by one as it takes them: the slow part of a long GIF)."""
     from PIL import Image
 
-    images = [Image.fromarray(np.asarray(f, np.uint8)) for f in frames]
+    def images():
+        for n, f in enumerate(frames, 1):
+            if progress is not None:
+                progress(n)
+            yield Image.fromarray(np.asarray(f, np.uint8))
+
+    stream = images()
     buf = io.BytesIO()
-    images[0].save(buf, format="GIF", save_all=True, append_images=images[1:], duration=int(round(1000 / fps)), loop=0)
+    next(stream).save(buf, format="GIF", save_all=True, append_images=stream, duration=int(round(1000 / fps)), loop=0)
     write_bytes(path, buf.getvalue())

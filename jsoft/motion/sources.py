@@ -1,0 +1,131 @@
+"""Where motion comes from: file types, clip names, folders of clips (the shipped CMU clips by default).
+
+    folder = clips_folder()                      # $JSOFT_MOCAP, else jsoft/motion/clips (28 CMU .bvh.gz)
+    files = clip_files(folder, ["09_10"])        # [.../09_10.bvh.gz]
+    theta, trans = read_motion(find_clip("09_10"), body)   # any motion file -> the body's rig at 60 fps
+
+A clip's name is its file name without `.bvh`, `.bvh.gz` or `.npz` ("09_10" for 09_10.bvh.gz): the
+name the configs' `clips:` lists, the demo's `--clip` and the sequence names use. Gzipped BVH is read
+wherever BVH is (the shipped clips are gzipped to keep the package small).
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from jsoft.errors import InputError
+from jsoft.motion.resample import PIPELINE_FPS
+
+SHIPPED_CLIPS = Path(__file__).resolve().parent / "clips"
+BVH_SUFFIXES = (".bvh", ".bvh.gz")
+CLIP_SUFFIXES = BVH_SUFFIXES + (".npz",)  # .npz: an AMASS sequence or a retargeted theta / trans / fps
+
+
+def is_bvh(path) -> bool:
+    return Path(path).name.lower().endswith(BVH_SUFFIXES)
+
+
+def clip_name(path) -> str:
+    """The file name without its motion suffix: '09_10' for 09_10.bvh.gz, 09_10.bvh or 09_10.npz."""
+    name = Path(path).name
+    for suffix in sorted(CLIP_SUFFIXES, key=len, reverse=True):  # .bvh.gz before .bvh
+        if name.lower().endswith(suffix):
+            return name[: -len(suffix)]
+    return Path(path).stem
+
+
+def clip_files(folder, names=None, suffixes=BVH_SUFFIXES) -> list[Path]:
+    """The clip files directly in `folder`, sorted by name; with `names`, only those clips, in that order."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError(folder, "no such folder", "a folder of motion clips")
+    files = sorted(p for p in folder.iterdir() if p.name.lower().endswith(tuple(suffixes)) and p.is_file())
+    if not names:
+        return files
+    by_name = {clip_name(p): p for p in files}
+    missing = [n for n in names if n not in by_name]
+    if missing:
+        raise InputError(folder, f"no clip named {', '.join(missing)}",
+                         f"names of {' / '.join(suffixes)} files in the folder, e.g. {', '.join(list(by_name)[:4])}")
+    return [by_name[n] for n in names]
+
+
+def clips_folder(folder=None, suffixes=BVH_SUFFIXES) -> Path:
+    """The folder of motion clips to use: `folder` (a config or command-line value), else $JSOFT_MOCAP,
+    else the clips shipped in the package. A folder named by the caller or the environment must hold
+    clips: InputError otherwise, never a silent fall-back to another folder."""
+    if folder:
+        where = Path(folder)
+    elif os.environ.get("JSOFT_MOCAP"):
+        where = Path(os.environ["JSOFT_MOCAP"])
+        folder = f"$JSOFT_MOCAP={where}"
+    else:
+        return SHIPPED_CLIPS
+    if not clip_files(where, suffixes=suffixes):  # raises for a missing folder
+        raise InputError(folder, f"no {' / '.join(suffixes)} clips in the folder",
+                         f"a folder of motion clips (the shipped ones: {SHIPPED_CLIPS})")
+    return where
+
+
+def find_clip(clip, folder=None) -> Path:
+    """A motion file: `clip` itself when it is a file, else the clip of that name in `clips_folder(folder)`."""
+    path = Path(clip)
+    if path.is_file():
+        return path
+    if path.parent == Path(".") and not path.suffix:  # a bare name such as "09_10"
+        return clip_files(clips_folder(folder, CLIP_SUFFIXES), [str(clip)], CLIP_SUFFIXES)[0]
+    raise InputError(path, "no such motion file", "a .bvh, .bvh.gz or .npz file, or a clip name such as 09_10")
+
+
+def load(path, **kwargs):
+    """A BVH (`.bvh`, `.bvh.gz`) or AMASS (`.npz`) file, by name: `load_bvh` or `load_amass` with kwargs."""
+    from jsoft.motion.amass import load_amass
+    from jsoft.motion.bvh import load_bvh
+
+    if is_bvh(path):
+        return load_bvh(path, **kwargs)
+    if Path(path).name.lower().endswith(".npz"):
+        return load_amass(path, **kwargs)
+    raise InputError(path, f"unknown motion file type {Path(path).suffix.lower()!r}", ".bvh, .bvh.gz or an AMASS .npz")
+
+
+def read_motion(path, body, beta=None, fps: float = PIPELINE_FPS, max_frames: int | None = None):
+    """theta (T, K, 3), trans (T, 3) metres at `fps` on `body`'s rig, from a motion file.
+
+    Accepts a BVH file (.bvh or .bvh.gz) or an AMASS sequence .npz (both retargeted with `retarget`, at
+    shape `beta`, default the mean), or a .npz of an already retargeted motion with arrays theta
+    (T, K, 3), trans (T, 3) and fps (). Other rates are resampled by time; `max_frames` keeps the first frames.
+    """
+    from jsoft.files import read_npz
+    from jsoft.motion.amass import load_amass
+    from jsoft.motion.bvh import load_bvh
+    from jsoft.motion.resample import resample
+    from jsoft.motion.retarget import retarget
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "no such motion file", "a .bvh, .bvh.gz or .npz file")
+    if is_bvh(path):
+        theta, trans, src_fps = retarget(load_bvh(path), body, beta)
+    elif path.suffix.lower() == ".npz":
+        arrays = read_npz(path, "a motion .npz")
+        if {"theta", "trans", "fps"} <= set(arrays):
+            theta, trans, src_fps = arrays["theta"], arrays["trans"], float(arrays["fps"])
+        else:
+            theta, trans, src_fps = retarget(load_amass(path, body=body), body)
+    else:
+        raise InputError(path, f"unknown motion format {path.suffix!r}", "a BVH file (.bvh, .bvh.gz) or an AMASS .npz")
+    theta = np.asarray(theta, np.float32)
+    trans = np.asarray(trans, np.float32)
+    if theta.ndim != 3 or theta.shape[1:] != (body.num_joints, 3) or trans.shape != (len(theta), 3):
+        raise InputError(path, f"motion of shapes theta {theta.shape}, trans {trans.shape}",
+                         f"theta (T, {body.num_joints}, 3) and trans (T, 3) for this body")
+    if len(theta) == 0:
+        raise InputError(path, "the motion has no frames", "at least one frame")
+    if abs(float(src_fps) - fps) > 1e-6:
+        theta, trans = resample(theta, trans, float(src_fps), fps)
+    if max_frames is not None:
+        theta, trans = theta[:max_frames], trans[:max_frames]
+    return np.asarray(theta, np.float32), np.asarray(trans, np.float32)
