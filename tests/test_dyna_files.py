@@ -4,13 +4,13 @@ import h5py
 import numpy as np
 import pytest
 
+from jsoft.data import names
 from jsoft.data.dyna import (
     DYNA_FEMALE,
     DYNA_MALE,
     DYNA_SEQUENCES,
     DynaFile,
     find_dyna_files,
-    split_name,
     write_dyna,
 )
 from jsoft.errors import InputError
@@ -48,7 +48,7 @@ def test_release_layout_with_a_missing_pair(tmp_path):
         assert d.read("50004_hips", slice(1, 3)).shape == (2, V, 3)
         with pytest.raises(InputError, match="no sequence '50020_knees'"):
             d.read("50020_knees")
-    assert split_name("50004_jiggle_on_toes") == ("50004", "jiggle_on_toes")
+    assert names.split("50004_jiggle_on_toes") == ("50004", "jiggle_on_toes")
 
 
 @pytest.mark.parametrize("name", ["dyna_female.h5", "dyna_dataset_f.h5", "dyna_female.hdf5", "dyna_female_zip.h5",

@@ -1,6 +1,7 @@
 import numpy as np
 
 from jsoft import metrics
+from jsoft.sim import signals
 
 
 def test_errors_and_speed_by_hand():
@@ -17,5 +18,5 @@ def test_errors_and_speed_by_hand():
 def test_spectrum_peak_at_oscillation_frequency():
     fps = 60.0
     t = np.arange(600) / fps
-    f, p = metrics.spectrum(np.sin(2 * np.pi * 4.0 * t)[:, None], fps)
-    assert abs(f[np.argmax(p)] - 4.0) < 0.11
+    f, p = signals.spectrum(np.sin(2 * np.pi * 4.0 * t)[:, None], fps)
+    assert abs(f[np.argmax(p)] - 4.0) <= (f[1] - f[0]) / 2  # the nearest frequency bin
