@@ -39,7 +39,9 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(folder, f"no clip named {first!r}", f"one of {', '.join(list(paths)[:8])} ...")
     clip = viewer.load_clip(paths[first], body, max_frames=args.max_frames)
     if args.bench:
-        result = viewer.benchmark(params, body, clip, args.bench)
+        from jsoft.bench.demo import benchmark
+
+        result = benchmark(params, body, clip, args.bench)
         print(json.dumps({"clip": clip.name, **result}))
         return 0
     player = viewer.Player(params, body, [clip])

@@ -29,6 +29,7 @@ from jsoft.motion.resample import (
     resample,
     resample_times,
 )
+from jsoft.motion.read import load, read_motion
 from jsoft.motion.retarget import Retargeted, is_synthetic_tpose, retarget, retarget_bvh, retarget_smpl
 from jsoft.motion.sources import (
     BVH_SUFFIXES,
@@ -39,8 +40,6 @@ from jsoft.motion.sources import (
     clips_folder,
     find_clip,
     is_bvh,
-    load,
-    read_motion,
 )
 
 
