@@ -26,7 +26,6 @@ from __future__ import annotations
 import math
 import os
 import re
-import sys
 import time
 import warnings
 from itertools import islice
@@ -38,6 +37,7 @@ import numpy as np
 import optax
 
 from jsoft import checkpoint, distributed
+from jsoft.progress import progress_bar
 from jsoft.errors import ConfigError, InputError, NumericalError
 
 LossFn = Callable[[Any, Any, jax.Array], "tuple[jax.Array, dict[str, jax.Array]]"]
@@ -460,32 +460,6 @@ def _numerical_error(step: int, epoch: int, loss: float, terms: dict, leaf_ok: A
     return err
 
 
-class _LogLines:
-    """The progress bar's interface for a log file: one whole line every `every` seconds (tqdm's carriage
-    returns pile up in one line there, and wait in the buffer for a newline)."""
-
-    def __init__(self, total: int | None, step: int, desc: str, every: float = 30.0):
-        self.total, self.n, self.desc, self.every = total, step, desc, every
-        self.t0 = self.last = time.perf_counter()
-        self.start, self.postfix = step, ""
-
-    def update(self, n: int = 1) -> None:
-        self.n += n
-        now = time.perf_counter()
-        if now - self.last >= self.every or self.n == self.total:
-            self.last = now
-            rate = (self.n - self.start) / max(now - self.t0, 1e-9)
-            of = f"/{self.total}" if self.total else ""
-            print(f"{self.desc}: step {self.n}{of}, {rate:.2f} steps/s, {now - self.t0:.0f} s{self.postfix}",
-                  file=sys.stderr, flush=True)
-
-    def set_postfix(self, refresh: bool = False, **kw) -> None:
-        self.postfix = "".join(f", {k} {v}" for k, v in kw.items())
-
-    def close(self) -> None:
-        pass
-
-
 def fit(loss_fn: LossFn, params: Any, data: Any, config: TrainConfig = TrainConfig(), *,
         ckpt_dir: str | os.PathLike | None = None, resume: bool = True,
         validate: Callable[[Any], dict] | None = None,
@@ -598,13 +572,7 @@ def fit(loss_fn: LossFn, params: Any, data: Any, config: TrainConfig = TrainConf
             history.val.append({"step": step, **_as_float_dict(validate(params), "validate")})
 
     train_fn = _get_step(loss_fn, config, total, optimizer, mesh)
-    show = True if progress is None else progress
-    if sys.stderr.isatty() or not show:
-        from tqdm import tqdm
-
-        bar = tqdm(total=total, initial=step, desc=desc, disable=not show, dynamic_ncols=True, leave=False)
-    else:
-        bar = _LogLines(total, step, desc)
+    bar = progress_bar(total, desc, initial=step, show=True if progress is None else progress)
     stopped = "done"
     session_steps, session_samples, step_time, compile_s = 0, 0, 0.0, 0.0
     try:

@@ -92,3 +92,11 @@ def test_stream_batch_equals_single(setup):
         one, off_one = frame(fast, one, theta[1, t], trans[1, t], beta[1])
     np.testing.assert_allclose(off_both[1], off_one, atol=1e-5)
     assert jax.tree_util.tree_map(jnp.shape, one) == jax.tree_util.tree_map(lambda x: x.shape[1:], both)
+
+
+def test_sizes_come_from_the_params(setup):
+    params, theta, _, beta = setup
+    assert jsoft.num_betas(params) == beta.shape[-1] and jsoft.num_vertices(params) == toy_body().num_vertices
+    carry = jsoft.stream_init(params, (3,))
+    assert carry["state"].shape == jsoft.init_state(params, (3,)).shape
+    assert carry["motion"]["pose"].shape == (3, pose_ae.latent_size(params["pose_ae"]))
