@@ -31,17 +31,16 @@ def test_descriptor_invariant_to_heading_and_position():
     body = toy_body()
     theta, trans, fps = _motion()
     params = pose_ae.init(jax.random.PRNGKey(0), pose_ae.PoseAEConfig(hidden=16, mesh_pcs=8, latent=4), body, theta)
-    cfg = pose_ae.PoseAEConfig(hidden=16, mesh_pcs=8, latent=4)
-    gamma = D.descriptor(params, theta, trans, fps, config=cfg)
+    gamma = D.descriptor(params, theta, trans, fps)
     assert gamma.shape == (40, 3 * 4 + 12)
     # Turn the whole performance by 70 degrees about the vertical and move it elsewhere.
     ry = axis_rotation("Y", jnp.asarray(1.2217))
     root = matrix_to_aa(ry @ aa_to_matrix(theta[:, 0]))
     theta2 = theta.at[:, 0].set(root)
     trans2 = trans @ ry.T + jnp.array([5.0, 0.0, -2.0])
-    gamma2 = D.descriptor(params, theta2, trans2, fps, config=cfg)
+    gamma2 = D.descriptor(params, theta2, trans2, fps)
     np.testing.assert_allclose(np.asarray(gamma2), np.asarray(gamma), atol=2e-3)
-    raw = D.descriptor(params, theta, trans, fps, raw_theta=True, config=cfg)
+    raw = D.descriptor(params, theta, trans, fps, raw_theta=True)
     assert raw.shape == (40, 3 * 54 + 12)
 
 
