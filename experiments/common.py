@@ -98,28 +98,29 @@ class Timer:
         return False
 
 
-def repo_root() -> Path:
-    return Path(__file__).resolve().parents[1]
+def load_run(run: Path):
+    """(params, meta, body) of a run folder: model.msgpack and the body named in its config.yaml."""
+    import yaml
 
+    import jsoft
 
-def mocap_folder(value: str | None = None) -> Path:
-    """Folder of BVH clips: the config's value, $JSOFT_MOCAP, or the CMU clips shipped in jsoft/motion/clips
-    (`jsoft.motion.clips_folder`: a named folder without clips is an error, not a fall-back)."""
-    from jsoft.motion import clips_folder
+    run = Path(run)
+    model = run / "model.msgpack"
+    if not model.is_file():
+        raise StageOrderError(f"{model}: no trained model; run `python -m experiments.run regress` first")
+    params, meta = jsoft.load(model)
+    cfg = {"body": "default"}
+    if (run / "config.yaml").is_file():
+        try:
+            loaded = yaml.safe_load((run / "config.yaml").read_text()) or {}
+        except yaml.YAMLError as err:
+            raise InputError(run / "config.yaml", f"not valid YAML ({err})") from None
+        cfg["body"] = loaded.get("body", "default") if isinstance(loaded, dict) else "default"
+    body = load_body(cfg)
+    from jsoft.viz.viewer import check_model
 
-    return clips_folder(value)
-
-
-def clip_files(folder: Path, names=None) -> list[Path]:
-    """The clips of a folder (sorted), optionally only those named (by stem, e.g. '09_10')."""
-    files = sorted(p for p in Path(folder).iterdir() if p.name.endswith((".bvh", ".bvh.gz")))
-    if names:
-        stems = {p.name.split(".")[0]: p for p in files}
-        missing = [n for n in names if n not in stems]
-        if missing:
-            raise InputError(folder, f"no clip named {', '.join(missing)}", "names of .bvh files in the folder")
-        files = [stems[n] for n in names]
-    return files
+    check_model(params, body, model)
+    return params, meta, body
 
 
 def train_regressor_variant(run: Path, cfg: dict, body, overrides: dict | None = None, out_dir: Path | None = None,

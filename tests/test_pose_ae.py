@@ -1,10 +1,8 @@
 from functools import partial
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from jsoft.body.toy import toy_body
 from jsoft.models import pose_ae
@@ -67,16 +65,12 @@ def test_loss_decreases_and_beats_the_mean_pose(tmp_path):
     assert after < float(before) and after < 0.5 * baseline
 
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "mocap" / "cmu"
-
-
-@pytest.mark.skipif(not (SHARED / "09_10.bvh").exists(), reason="shared CMU clips not present")
 def test_theta_bar_is_smooth_on_a_real_clip():
     from jsoft.body import default
-    from jsoft.motion import load_bvh, resample, retarget
+    from jsoft.motion import SHIPPED_CLIPS, load_bvh, resample, retarget
 
     body = default()
-    theta, trans, fps = retarget(load_bvh(SHARED / "09_10.bvh"), body)
+    theta, trans, fps = retarget(load_bvh(SHIPPED_CLIPS / "09_10.bvh.gz"), body)
     theta, trans = resample(theta, trans, fps, 60.0)
     cfg = pose_ae.PoseAEConfig(latent=10, hidden=64, residual_units=1, mesh_pcs=32)
     params = pose_ae.init(jax.random.key(3), cfg, body, np.asarray(theta))

@@ -147,14 +147,8 @@ def _complete(h5: Path, names: list[str]) -> bool:
 
 
 def run(args: argparse.Namespace) -> int:
-    from experiments.common import (
-        Timer,
-        clip_files,
-        load_body,
-        mocap_folder,
-        setup,
-        update_metrics,
-    )
+    from experiments.common import Timer, load_body, setup, update_metrics
+    from jsoft import motion
     from jsoft.data.store import read_splits
     from jsoft.sim import SimConfig
     from jsoft.body.regions import breast_prominence, breast_score, fatness, paint
@@ -164,7 +158,7 @@ def run(args: argparse.Namespace) -> int:
     out = run_dir / "data"
     h5 = out / "dyna.h5"
     body = load_body(cfg)
-    files = {p.name.split(".")[0]: p for p in clip_files(mocap_folder(d["mocap"]), d["clips"] or None)}
+    files = {motion.clip_name(p): p for p in motion.clip_files(motion.clips_folder(d["mocap"]), d["clips"] or None)}
     subjects = subject_betas(d, body.num_betas, cfg["seed"])
     splits = plan(d, subjects, sorted(files))
     regions = paint(body)
@@ -210,7 +204,6 @@ def _simulate(args, cfg, run_dir, body, files, subjects, splits, names, config, 
 
     None on every process but 0 of a multi-host run (process 0 assembles and summarises)."""
     import jax
-    from tqdm import tqdm
 
     from experiments.common import Timer
     from jsoft import distributed
@@ -218,6 +211,7 @@ def _simulate(args, cfg, run_dir, body, files, subjects, splits, names, config, 
     from jsoft.data.dyna import DynaFile, write_dyna
     from jsoft.data.store import write_splits, write_truth
     from jsoft.files import read_npz, save_npz, write_text
+    from jsoft.progress import progress_bar
     from jsoft.sim import Chunk, Job, Simulator
 
     d = cfg["data"]
@@ -243,7 +237,8 @@ def _simulate(args, cfg, run_dir, body, files, subjects, splits, names, config, 
     renders = {}
     pending: dict[int, list] = {}
     stats_all = {}
-    with Timer() as t_sim, tqdm(total=frames_total, desc="simulate", unit="frame", disable=None) as bar:
+    bar = progress_bar(frames_total, "simulate", unit="frame")
+    with Timer() as t_sim:
         for ev in sim.stream(jobs):
             if isinstance(ev, Chunk):
                 pending.setdefault(ev.job, []).append(ev)
@@ -264,6 +259,7 @@ def _simulate(args, cfg, run_dir, body, files, subjects, splits, names, config, 
                 path = run_dir / "renders" / f"data_{subject}.png"
                 render_subject(body, f"{subject} b1={subjects[subject][1]:+.1f}", job.beta, verts, offs, d["renders"], path)
                 renders[subject] = str(path.relative_to(run_dir))
+    bar.close()
     t_simulate = t_sim.s
     if jax.process_count() > 1:
         merged = _merge_processes(parts, {"stats": stats_all, "renders": renders, "frames": frames_total,

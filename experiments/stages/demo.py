@@ -27,7 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from experiments.stages.export import load_run
+    from experiments.common import load_run
     from jsoft import motion
     from jsoft.viz import viewer
 

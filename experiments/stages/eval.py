@@ -79,16 +79,15 @@ def plot_speed(curves: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def render_clips(model_params, body, clips, frames: int, gif_frames: int, out: Path) -> dict:
+def render_clips(model_params, body, clips, frames: int, gif_frames: int, out: Path, mocap=None) -> dict:
     """Figure-8 style frames (new motion, new subject) and a GIF of a heavy and a thin body running."""
-    from experiments.common import clip_files, mocap_folder
-    from jsoft import api
+    from jsoft import api, motion
     from jsoft.body import skin
     from jsoft.motion import load_bvh, resample, retarget
     from jsoft.viz.render import colormap, render, save_gif, save_png, tile
 
     shapes = {"heavy (beta1 = -2)": -2.0, "thin (beta1 = +0.5)": 0.5}
-    files = {p.name.split(".")[0]: p for p in clip_files(mocap_folder())}
+    files = {motion.clip_name(p): p for p in motion.clip_files(motion.clips_folder(mocap))}
     written = {}
     faces = np.asarray(body.faces)
     for clip in clips:
@@ -303,7 +302,8 @@ def run(args: argparse.Namespace) -> int:
     (run_dir / "renders").mkdir(exist_ok=True)
     plot_speed(curves, run_dir / "figures" / "speed_vs_beta1.png")
     with Timer() as t:
-        renders = render_clips(full, body, e["render_clips"], e["render_frames"], e["gif_frames"], run_dir / "renders")
+        renders = render_clips(full, body, e["render_clips"], e["render_frames"], e["gif_frames"], run_dir / "renders",
+                               cfg["data"]["mocap"])
     timings["render_s"] = t.s
     part = {"errors": errors, "speed_vs_beta1": curves, "speed_sequences": speed_names, "runtime_ms": runtime,
             "dyna": dyna_report, "groups": {k: len(v) for k, v in groups.items()}, "timings": timings}

@@ -49,32 +49,6 @@ def parse_beta(text: str | None, num_betas: int) -> np.ndarray:
     return beta
 
 
-def load_run(run: Path):
-    """(params, meta, body) of a run folder: model.msgpack and the body named in its config.yaml."""
-    import yaml
-
-    import jsoft
-    from experiments.common import load_body
-
-    run = Path(run)
-    model = run / "model.msgpack"
-    if not model.is_file():
-        raise StageOrderError(f"{model}: no trained model; run `python -m experiments.run regress` first")
-    params, meta = jsoft.load(model)
-    cfg = {"body": "default"}
-    if (run / "config.yaml").is_file():
-        try:
-            loaded = yaml.safe_load((run / "config.yaml").read_text()) or {}
-        except yaml.YAMLError as err:
-            raise InputError(run / "config.yaml", f"not valid YAML ({err})") from None
-        cfg["body"] = loaded.get("body", "default") if isinstance(loaded, dict) else "default"
-    body = load_body(cfg)
-    from jsoft.viz.viewer import check_model
-
-    check_model(params, body, model)
-    return params, meta, body
-
-
 def run(args: argparse.Namespace) -> int:
     import jax
     import jax.numpy as jnp
@@ -98,6 +72,8 @@ def run(args: argparse.Namespace) -> int:
 
     def say(done: str) -> None:
         print(f"{done} ({time.perf_counter() - t0:.0f} s)", flush=True)
+
+    from experiments.common import load_run
 
     params, meta, body = load_run(Path(args.run))
     beta = parse_beta(args.beta, body.num_betas)

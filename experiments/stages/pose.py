@@ -55,13 +55,14 @@ def test_clip_names(run) -> set[str]:
 
 def collect_poses(body, files, stride: int, exclude: set[str], progress=True):
     """theta (N, K, 3) of every clip and its mirror at the native rate, skipping excluded clip ids."""
-    from tqdm import tqdm
-
-    from jsoft.motion import load_bvh, mirror, retarget
+    from jsoft.motion import clip_name, load_bvh, mirror, retarget
+    from jsoft.progress import progress_bar
 
     train, held, used = [], [], []
-    for path in tqdm(files, desc="poses", disable=None if progress else True):  # None: a terminal only
-        clip = path.name.split(".")[0]
+    bar = progress_bar(len(files), "poses", unit="clip", show=progress)
+    for path in files:
+        bar.update()
+        clip = clip_name(path)
         theta, _, _ = retarget(load_bvh(path), body)
         theta = np.asarray(theta, np.float32)[::stride]
         both = np.concatenate([theta, mirror(theta, None, body)[0]])
@@ -70,6 +71,7 @@ def collect_poses(body, files, stride: int, exclude: set[str], progress=True):
         else:
             train.append(both)
             used.append(clip)
+    bar.close()
     return (np.concatenate(train), np.concatenate(held) if held else None, used)
 
 
@@ -115,7 +117,8 @@ def figure(params, body, theta, path, frames: int) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from experiments.common import Timer, clip_files, load_body, mocap_folder, setup, update_metrics
+    from experiments.common import Timer, load_body, setup, update_metrics
+    from jsoft import motion
     from jsoft import api, distributed
     from jsoft.models import pose_ae
     from jsoft.train import TrainConfig, fit
@@ -131,7 +134,7 @@ def run(args: argparse.Namespace) -> int:
                                   mesh_pcs=p["mesh_pcs"])
     exclude = test_clip_names(run_dir)
     with Timer() as t_collect:
-        theta, held, used = collect_poses(body, clip_files(mocap_folder(p["mocap"])), p["stride"], exclude)
+        theta, held, used = collect_poses(body, motion.clip_files(motion.clips_folder(p["mocap"])), p["stride"], exclude)
     if held is None:  # no data split yet: hold out every 10th second-long block
         block = (np.arange(len(theta)) // 120) % 10 == 9
         theta, held = theta[~block], theta[block]
