@@ -5,6 +5,8 @@ body: default
 data:
   train_subjects: [[-1.0, -2.0], [1.0, 1.0]]
   test_subjects: [[0.0, -1.0]]
+  validation_subjects: [[0.5, -1.5]]
+  validation_motions: 1
   clips: ["09_01", "09_10", "02_01", "07_01"]
   held_out_motions: ["09_10"]
   max_frames: 60

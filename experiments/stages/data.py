@@ -16,6 +16,10 @@ DEFAULTS = {
         "train_subjects": [[-1.0, -2.0], [1.0, -1.4], [-0.6, -0.8], [0.8, -0.3], [-1.2, 0.2], [1.2, 0.5],
                            [-0.3, 0.9], [0.4, 2.5]],
         "test_subjects": [[-0.8, -2.5], [0.9, -1.0], [-0.4, 0.4], [1.1, 1.6]],
+        # Validation (what every tuned choice is selected on, never tested on): bodies of its own ('c00'..)
+        # and `validation_motions` training clips that no test sequence performs, moved out of training.
+        "validation_subjects": [[0.3, -1.8], [-0.9, 1.2]],
+        "validation_motions": 2,
         "other_beta_std": 0.5,
         "clips": [],  # clip names (default: every clip of the mocap folder)
         "mocap": None,  # folder of BVH clips (default: the CMU clips shipped with jsoft)
@@ -38,8 +42,10 @@ FPS = 60.0
 
 def check_config(cfg: dict) -> str | None:
     d = cfg["data"]
-    for key in ("train_subjects", "test_subjects"):
-        if not d[key] or any(not isinstance(b, list) or not b or len(b) > 16 for b in d[key]):
+    if d["validation_motions"] < 0:
+        return f"'data.validation_motions' = {d['validation_motions']} (expected 0 or more)"
+    for key in ("train_subjects", "test_subjects", "validation_subjects"):
+        if (not d[key] and key != "validation_subjects") or any(not isinstance(b, list) or not b or len(b) > 16 for b in d[key]):
             return f"'data.{key}' must be a non-empty list of beta lists (1 to 16 values each)"
     for key in ("max_frames", "substeps", "batch"):
         if d[key] < 1:
@@ -55,10 +61,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def subject_betas(d: dict, num_betas: int, seed: int) -> dict:
-    """{subject name: beta (B,)}; train subjects 'a00'.., test subjects 'b00'.."""
+    """{subject name: beta (B,)}; train subjects 'a00'.., test 'b00'.., validation 'c00'.. (drawn last, so
+    the train and test bodies do not depend on the validation ones)."""
     rng = np.random.default_rng(seed)
     out = {}
-    for prefix, key in (("a", "train_subjects"), ("b", "test_subjects")):
+    for prefix, key in (("a", "train_subjects"), ("b", "test_subjects"), ("c", "validation_subjects")):
         for i, given in enumerate(d[key]):
             beta = (rng.normal(size=num_betas) * d["other_beta_std"]).astype(np.float32)
             beta[: len(given)] = given
@@ -67,8 +74,14 @@ def subject_betas(d: dict, num_betas: int, seed: int) -> dict:
 
 
 def plan(d: dict, subjects: dict, clips: list[str]) -> dict:
-    """Which subject performs which motion, and the splits. Motion names: clip ids, and their mirrors
-    (`jsoft.data.names.mirrored`); sequence names '<subject>_<motion>'."""
+    """Which subject performs which motion, and the train / validation / test splits. Motion names: clip
+    ids, and their mirrors (`jsoft.data.names.mirrored`); sequence names '<subject>_<motion>'.
+
+    The test split is planned first, exactly as without validation (its numbers stay comparable); the
+    validation clips are then `validation_motions` training clips that no test sequence performs, spread
+    over the sorted candidates, and leave training with their mirrors. Validation repeats the test
+    design on its own bodies and clips: training subjects on validation clips (new motion), validation
+    subjects on training motions (new body) and on validation clips (new both)."""
     from jsoft.data import names
 
     motions = clips + ([names.mirrored(c) for c in clips] if d["mirrors"] else [])
@@ -77,7 +90,15 @@ def plan(d: dict, subjects: dict, clips: list[str]) -> dict:
     held_motions = [m for m in motions if m in held and not names.is_mirror(m)]
     train_subj = [s for s in subjects if s.startswith("a")]
     test_subj = [s for s in subjects if s.startswith("b")]
-    pairs = {"train": [], "test": []}
+    val_subj = [s for s in subjects if s.startswith("c")]
+    plain = [m for m in train_motions if not names.is_mirror(m)]
+    test = _group_pairs(d, train_subj, test_subj, held_motions, plain)
+    used = {names.clip_of(m) for _, m in test}
+    free = [m for m in plain if m not in used]
+    n_val = min(d["validation_motions"], max(len(free) - 1, 0))  # one free clip stays in training
+    val_clips = [free[int(i)] for i in np.linspace(0, len(free) - 1, n_val).round()] if n_val else []
+    train_motions = [m for m in train_motions if names.clip_of(m) not in set(val_clips)]
+    pairs = {"train": [], "validation": [], "test": test}
     if d["all_motions"]:
         pairs["train"] = [(s, m) for s in train_subj for m in train_motions]
     else:
@@ -85,20 +106,30 @@ def plan(d: dict, subjects: dict, clips: list[str]) -> dict:
         for i, m in enumerate(train_motions):
             for k in range(max(1, per * len(train_subj) // len(train_motions))):
                 pairs["train"].append((train_subj[(i + k) % len(train_subj)], m))
-    for j, m in enumerate(held_motions):  # new motion, known bodies
-        for k in range(d["new_motion_subjects"]):
-            pairs["test"].append((train_subj[(j * 3 + k) % len(train_subj)], m))
-    plain = [m for m in train_motions if not names.is_mirror(m)]
-    for j, s in enumerate(test_subj):  # new bodies: known motions, then new motions
-        for k in range(d["test_body_train_motions"]):
-            pairs["test"].append((s, plain[(j * 5 + k * 7) % len(plain)]))
-        for k in range(d["test_body_new_motions"]):
-            if held_motions:
-                pairs["test"].append((s, held_motions[(j + k) % len(held_motions)]))
+    if val_clips or val_subj:
+        pairs["validation"] = _group_pairs(d, train_subj, val_subj, val_clips,
+                                           [m for m in train_motions if not names.is_mirror(m)])
     pairs = {k: sorted(set(v)) for k, v in pairs.items()}
-    return {"subjects": {"train": train_subj, "test": test_subj},
+    val_motions = sorted(m for m in motions if names.clip_of(m) in set(val_clips))
+    return {"subjects": {"train": train_subj, "validation": val_subj, "test": test_subj},
             "sequences": {k: [names.join(s, m) for s, m in v] for k, v in pairs.items()},
-            "motions": {"train": train_motions, "held_out": sorted(held)}}
+            "motions": {"train": train_motions, "validation": val_motions, "held_out": sorted(held)}}
+
+
+def _group_pairs(d: dict, train_subj, new_subj, new_motions, known_motions) -> list[tuple[str, str]]:
+    """(subject, motion) pairs of one held-out split: training subjects on its new motions, its new
+    subjects on known motions and on its new motions."""
+    pairs = []
+    for j, m in enumerate(new_motions):  # new motion, known bodies
+        for k in range(d["new_motion_subjects"]):
+            pairs.append((train_subj[(j * 3 + k) % len(train_subj)], m))
+    for j, s in enumerate(new_subj):  # new bodies: known motions, then new motions
+        for k in range(d["test_body_train_motions"]):
+            pairs.append((s, known_motions[(j * 5 + k * 7) % len(known_motions)]))
+        for k in range(d["test_body_new_motions"]):
+            if new_motions:
+                pairs.append((s, new_motions[(j + k) % len(new_motions)]))
+    return pairs
 
 
 def motion_of(clip_path, body, beta, mirror: bool, d: dict):
@@ -166,7 +197,7 @@ def run(args: argparse.Namespace) -> int:
     splits["fatness"] = {s: float(fatness(body, b)) for s, b in subjects.items()}
     splits["breast_score"] = {s: float(breast_score(breast_prominence(body, b, regions))) for s, b in subjects.items()}
     splits["fps"] = FPS
-    names = splits["sequences"]["train"] + splits["sequences"]["test"]
+    names = [n for part in ("train", "validation", "test") for n in splits["sequences"][part]]
     config = SimConfig(substeps=d["substeps"], burn_in=d["burn_in"], fps=FPS)
     done_before = _complete(h5, names) and (out / "splits.json").exists() and not args.force
     if done_before and read_splits(run_dir).get("sequences") != splits["sequences"]:
@@ -273,7 +304,7 @@ def _simulate(args, cfg, run_dir, body, files, subjects, splits, names, config, 
         write_splits(run_dir, splits)
     for n in names:  # dyna.h5 now holds them: the parts were only there to resume an interrupted run
         (parts / f"{n}.npz").unlink(missing_ok=True)
-    frames = {"train": 0, "test": 0}
+    frames = {"train": 0, "validation": 0, "test": 0}
     with DynaFile(h5) as f:
         for k in frames:
             frames[k] = int(sum(f.num_frames(n) for n in splits["sequences"][k]))

@@ -4,6 +4,7 @@
     clip_of("09_10-mirror")     -> "09_10";  is_mirror("09_10-mirror") -> True
     join("a03", mirrored("09_10")) -> "a03_09_10-mirror"
     test_groups(splits)         -> {"new_motion": [...], "new_body": [...], "new_both": [...]}
+    test_groups(splits, "validation")   the same groups of the validation part
 
 The subject is everything before the first '_' (Dyna's '50004_jiggle_on_toes' parses the same way);
 CMU clip ids contain '_' themselves, so a name is never split further than once.
@@ -59,12 +60,13 @@ def clip_of(motion: str) -> str:
     return str(motion).removesuffix(MIRROR)
 
 
-def test_groups(splits: dict) -> dict[str, list[str]]:
-    """Test sequences by what is new in them: the motion (a training subject), the body, or both."""
+def test_groups(splits: dict, part: str = "test") -> dict[str, list[str]]:
+    """Sequences of a held-out part ("test" or "validation") by what is new in them: the motion (a
+    training subject), the body, or both. A splits file without the part gives empty groups."""
     train_subjects = set(splits["subjects"]["train"])
     train_motions = {motion_of(n) for n in splits["sequences"]["train"]}
     groups = {"new_motion": [], "new_body": [], "new_both": []}
-    for name in splits["sequences"]["test"]:
+    for name in splits["sequences"].get(part, []):
         subject, motion = split(name)
         if subject in train_subjects:
             groups["new_motion"].append(name)
@@ -74,7 +76,8 @@ def test_groups(splits: dict) -> dict[str, list[str]]:
 
 
 def held_out_clips(splits: dict) -> set[str]:
-    """Clips that no training sequence performs (a new body on a training motion shares its clip)."""
+    """Clips that no training sequence performs, of the test and validation parts (a new body on a
+    training motion shares its clip)."""
     seqs = splits.get("sequences", {})
     clips = lambda names: {clip_of(motion_of(n)) for n in names}
-    return clips(seqs.get("test", [])) - clips(seqs.get("train", []))
+    return clips(seqs.get("test", []) + seqs.get("validation", [])) - clips(seqs.get("train", []))

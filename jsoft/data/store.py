@@ -1,7 +1,7 @@
 """Per-sequence files of a run folder, each written atomically so an interrupted stage redoes only what
 is missing:
 
-    data/splits.json             subjects and sequences of the train / test splits, and each subject's beta
+    data/splits.json             subjects and sequences of the train / validation / test splits, each subject's beta
     data/truth/<name>.npz        simulator truth (beta, theta, trans, offsets): used only for scoring
     fit/<name>.npz               fitted beta, theta, trans, extracted offsets, per-frame residual and flags
 
@@ -77,7 +77,9 @@ def write_splits(run, splits: dict) -> None:
 
 
 def read_splits(run) -> dict:
-    """{"subjects": {"train": [...], "test": [...]}, "sequences": {"train": [...], "test": [...]}, ...}."""
+    """{"subjects": {"train": [...], "validation": [...], "test": [...]}, "sequences": {...the same parts}, ...}.
+
+    "validation" may be missing (splits written before it existed, or by hand): it reads as empty."""
     path = Path(run) / "data" / "splits.json"
     if not path.exists():
         raise InputError(path, "no such file", "data/splits.json written by the data stage")
@@ -88,4 +90,5 @@ def read_splits(run) -> dict:
     for part in ("subjects", "sequences"):
         if not isinstance(splits.get(part), dict) or not {"train", "test"} <= set(splits[part]):
             raise InputError(path, f"no '{part}' with 'train' and 'test' lists", "a splits file written by the data stage")
+        splits[part].setdefault("validation", [])
     return splits
