@@ -1,4 +1,5 @@
-"""Export a motion animated with a trained model: PLY/OBJ sequence, PC2 point cache + rest OBJ, glTF (.glb)."""
+"""Export a motion animated with a trained model: PLY/OBJ sequence, PC2 point cache + rest OBJ, glTF (.glb), USD;
+or the model itself as an ONNX streaming frame (`onnx`, docs/export.md)."""
 from __future__ import annotations
 
 import argparse
@@ -9,7 +10,7 @@ import numpy as np
 
 from jsoft.errors import InputError, StageOrderError
 
-FORMATS = ("ply", "obj", "pc2", "glb")
+FORMATS = ("ply", "obj", "pc2", "glb", "usd", "onnx")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -23,7 +24,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, default=None, help="export only the first N frames (at 60 fps)")
     parser.add_argument("--formats", default="ply,pc2,glb",
                         help=f"comma-separated subset of {','.join(FORMATS)}"
-                             " (default: %(default)s; obj = an OBJ sequence)")
+                             " (default: %(default)s; obj = an OBJ sequence; usd = an animated mesh, .usdc; onnx ="
+                             " the model's streaming frame with its .json, needs no motion frames)")
     parser.add_argument("--name", default=None, help="base name of the files (default: the clip's name)")
     parser.add_argument("--no-soft", action="store_true", help="skinning only, no soft tissue (for comparison)")
     parser.add_argument("--gltf-normals", choices=("on", "off"), default="on",
@@ -84,6 +86,13 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
 
+    files = {}
+    if "onnx" in formats:
+        import jsoft.export
+
+        onnx_path, json_path = jsoft.export.onnx(params, out / f"{name}.onnx", body=body, fps=fps)
+        files["onnx"] = {"file": onnx_path.name, "bytes": onnx_path.stat().st_size, "metadata": json_path.name}
+        say("onnx streaming frame written")
     # What jsoft.animate does at the model's 60 fps, with the offsets kept for the colour map.
     if args.no_soft:
         offsets = np.zeros((len(theta), body.num_vertices, 3), np.float32)
@@ -95,7 +104,6 @@ def run(args: argparse.Namespace) -> int:
     faces = np.asarray(body.faces)
     rest = np.asarray(shaped(body, jnp.asarray(beta)))
     vmax = E.robust_max(offsets)
-    files = {}
     if "ply" in formats or "obj" in formats:
         for fmt in ("ply", "obj"):
             if fmt in formats:
@@ -118,6 +126,13 @@ def run(args: argparse.Namespace) -> int:
                     extras={"motion": str(args.motion), "beta": beta.tolist()})
         files["glb"] = {"file": f"{name}.glb", "bytes": (out / f"{name}.glb").stat().st_size,
                         "chunks": int(np.ceil(max(len(verts) - 1, 1) / E.MAX_TARGETS))}
+    if "usd" in formats:
+        import jsoft.export
+
+        jsoft.export.usd(out / f"{name}.usdc", verts, faces, offsets, fps)
+        files["usd"] = {"file": f"{name}.usdc", "bytes": (out / f"{name}.usdc").stat().st_size,
+                        "primvar": "softOffsetMm"}
+        say("usd written")
     info = {"motion": str(args.motion), "run": str(args.run), "frames": int(len(verts)), "fps": fps,
             "seconds": len(verts) / fps, "vertices": int(body.num_vertices), "beta": beta.tolist(),
             "soft_tissue": not args.no_soft, "units": "m", "up": "+y", "forward": "+z",
