@@ -123,36 +123,56 @@ def load_run(run: Path):
     return params, meta, body
 
 
+def seed_dir(run: Path, k: int) -> Path:
+    """Folder of seed k's autoencoder and regressors: the run folder for seed 0, seeds/<k>/ for the others."""
+    return Path(run) if k == 0 else Path(run) / "seeds" / str(k)
+
+
+def seed_of(cfg: dict, k: int) -> int:
+    """The random seed of a run's k-th seed (seed 0 is the config's own, so one-seed runs keep their numbers)."""
+    return cfg["seed"] + k
+
+
+def training_records(run: Path, cfg: dict, body, k: int = 0) -> list[dict]:
+    """The regressor's training records (`jsoft.data.sequences.sequence_records`) under seed k's autoencoder."""
+    from jsoft import api
+    from jsoft.data.sequences import sequence_records
+    from jsoft.data.store import read_splits
+
+    soft_params, _ = api.load(seed_dir(run, k) / "soft_ae.msgpack")
+    pose_params, _ = api.load(Path(run) / "pose_ae.msgpack")
+    return sequence_records(run, read_splits(run)["sequences"]["train"], body, soft_params, pose_params,
+                            cfg["regress"]["mirror"])
+
+
 def train_regressor_variant(run: Path, cfg: dict, body, overrides: dict | None = None, out_dir: Path | None = None,
-                            force: bool = False, records=None, redo_transfer: bool | None = None) -> dict:
-    """Train one regressor variant (the full model, or an ablation via overrides of the regress settings) on
-    the run's training fits and write its regressor.msgpack and model.msgpack; returns the stage report
-    ({} on every process but the main one).
+                            force: bool = False, records=None, redo_transfer: bool | None = None, k: int = 0) -> dict:
+    """Train one regressor variant (the full model, or an ablation via overrides of the regress settings) of
+    seed k (its autoencoder, `seed_dir`, and its random seed, `seed_of`) on the run's training fits and write
+    its regressor.msgpack and model.msgpack; returns the stage report ({} on every process but the main one).
 
     force retrains from scratch; the transferred sequences are redone too unless redo_transfer is False
-    (variants of one eval run share them, and the records: `jsoft.data.sequences.sequence_records`)."""
+    (variants of one eval run share them, and the records of their seed: `training_records`)."""
     from jsoft import api, distributed
-    from jsoft.data.sequences import sequence_records, with_gamma
-    from jsoft.data.store import read_splits
+    from jsoft.data.sequences import with_gamma
     from jsoft.transfer import assemble, cached_transfer, train_regressor
 
     rcfg = dict(cfg["regress"], **(overrides or {}))
     out_dir = Path(out_dir or run)
     out_dir.mkdir(parents=True, exist_ok=True)
-    soft_params, soft_meta = api.load(run / "soft_ae.msgpack")
+    soft_params, soft_meta = api.load(seed_dir(run, k) / "soft_ae.msgpack")
     pose_params, _ = api.load(run / "pose_ae.msgpack")
     with Timer() as t_prep:
         if records is None:
-            records = sequence_records(run, read_splits(run)["sequences"]["train"], body, soft_params, pose_params,
-                                       rcfg["mirror"])
+            records = training_records(run, dict(cfg, regress=rcfg), body, k)
         if not rcfg["mirror"]:
             records = [r for r in records if not r["mirror"]]
     with Timer() as t_transfer:
-        folder = run / "logs" / f"transfer{'' if rcfg['mirror'] else '_nomirror'}"
-        extra = cached_transfer(records, rcfg, cfg["seed"], folder,
+        folder = seed_dir(run, k) / "logs" / f"transfer{'' if rcfg['mirror'] else '_nomirror'}"
+        extra = cached_transfer(records, rcfg, seed_of(cfg, k), folder,
                                 resume=not (force if redo_transfer is None else redo_transfer)) if rcfg["transfer"] else []
     with Timer() as t_train:
-        params, history = train_regressor(with_gamma(records + extra, rcfg["raw_theta"]), rcfg, cfg["seed"],
+        params, history = train_regressor(with_gamma(records + extra, rcfg["raw_theta"]), rcfg, seed_of(cfg, k),
                                           out_dir / "logs" / "regress_ckpt", resume=not force,
                                           mesh=distributed.mesh_from_config(cfg))
     if not distributed.is_main():  # every process trained the same replicated params; one writes them
@@ -161,7 +181,7 @@ def train_regressor_variant(run: Path, cfg: dict, body, overrides: dict | None =
     model = assemble(soft_params, pose_params, params, rcfg["raw_theta"])
     meta = {"fps": api.MODEL_FPS, "raw_theta": rcfg["raw_theta"], "transfer": rcfg["transfer"], "mirror": rcfg["mirror"],
             "soft_ae": soft_meta.get("config"), "regress": rcfg, "body": body.info.get("name"),
-            "num_betas": body.num_betas, "num_vertices": body.num_vertices}
+            "num_betas": body.num_betas, "num_vertices": body.num_vertices, "seed": seed_of(cfg, k)}
     api.save(out_dir / "model.msgpack", model, meta)
     return {"train_s": t_train.s, "transfer_s": t_transfer.s, "prepare_s": t_prep.s,
             "sequences": len(records), "transferred_sequences": len(extra),

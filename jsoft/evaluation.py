@@ -2,11 +2,12 @@
 
 A model under test is a function (theta (T, K, 3), trans (T, 3), beta (B,)) -> offsets (T, V, 3):
 
-    models = {"zero": zero_model(body), "full": regressor_model(params)}
-    rows = errors_table(run, body, models, names.test_groups(splits))     # mm per model and split
-    curves = speed_curves(run, body, models, test_names, beta1=[-2, 0], frames=300)   # Figure 7
+    models = {"zero": [zero_model(body)], "ours": [regressor_model(p) for p in params_per_seed]}
+    scores = score(run, body, models, test_names, "fitted")        # per model, seed and sequence
+    table = summarise(scores, names.test_groups(splits))           # means, 95 % intervals, wins
+    curves = speed_curves(run, body, {"ours": fn}, test_names, beta1=[-2, 0], frames=300)   # Figure 7
 
-Truth and fits are read from a run folder (`jsoft.data.store`).
+Truth and fits are read from a run folder (`jsoft.data.store`); the protocols are `PROTOCOLS`.
 """
 from __future__ import annotations
 
@@ -32,24 +33,29 @@ def regressor_model(params):
                                                 jnp.asarray(b, jnp.float32)))
 
 
-def dyna_model(run, body, names, latent: int, seed: int):
-    """The Dyna-style AR(2) baseline fitted on the unflagged fitted sequences `names`: (model, fit report)."""
+def dyna_model(run, body, names, latent: int, seed: int, shape: str = "phi"):
+    """The Dyna-style AR(2) baseline fitted on the unflagged fitted sequences `names`: (model, fit report).
+
+    shape: what its coefficients are linear in: "phi", the simulator's own fatness variable (which sets
+    the simulated tissue, so the baseline reads a simulator variable), or "beta", the body's beta[1] (what
+    a user of real scans has)."""
     from jsoft.body.regions import fatness
     from jsoft.data.store import read_fit
     from jsoft.models import dyna_baseline
 
+    shape_of = (lambda b: float(fatness(body, b))) if shape == "phi" else (lambda b: float(np.asarray(b)[1]))
     seqs = []
     for name in names:
         f = read_fit(run, name)
         keep = ~f["flagged"].astype(bool)
         if keep.all():
             seqs.append({"offsets": f["offsets"], "theta": f["theta"], "trans": f["trans"],
-                         "phi": float(fatness(body, f["beta"]))})
+                         "phi": shape_of(f["beta"])})
     n = sum(len(s["offsets"]) for s in seqs)
     params, report = dyna_baseline.fit(seqs, latent=min(latent, n - 1), fps=FPS, key=jax.random.key(seed))
 
     def predict(th, tr, b):
-        return np.asarray(dyna_baseline.predict(params, th, tr, FPS, float(fatness(body, b))))
+        return np.asarray(dyna_baseline.predict(params, th, tr, FPS, shape_of(b)))
 
     return predict, report
 
@@ -62,51 +68,98 @@ def zero_model(body):
 # ---------------------------------------------------------------------------------------------------
 # Measures
 
+# The two protocols of the report. The paper's is what a user with 4D scans can measure; truth is what
+# only a simulator can give, and shows what the fit's own error adds.
+PROTOCOLS = {
+    "fitted": "the paper's: fitted beta, theta, trans in; the offsets the fit extracted (Eq. 3) as the target",
+    "truth": "simulator truth in; the simulator's own offsets as the target",
+}
+WIN_MEASURES = ("mean_mm", "soft_mm")  # the measures a model is said to beat another on
 
-def held_out_error(run, model, names) -> dict:
-    """Mean over sequences of the offset error (mm) of a trained model driven by the fits (theta, trans,
-    beta), against the simulator's truth, and the same for zero offsets."""
-    from jsoft import api
+
+def protocol_data(run, name: str, protocol: str) -> dict:
+    """{"theta", "trans", "beta"} inputs and the "target" offsets of one sequence under a protocol, and the
+    simulator's "truth" offsets (which define the soft region under both)."""
     from jsoft.data.store import read_fit, read_truth
-    from jsoft.metrics import vertex_error_mm
 
-    ours, zero = [], []
-    for name in names:
-        truth = read_truth(run, name)
-        fit = read_fit(run, name)
-        gamma = api.descriptor(model, jnp.asarray(fit["theta"]), jnp.asarray(fit["trans"]), FPS)
-        pred = np.asarray(jax.jit(api.apply)(model, gamma, jnp.asarray(fit["beta"])))
-        ours.append(vertex_error_mm(pred, truth["offsets"]))
-        zero.append(vertex_error_mm(np.zeros_like(truth["offsets"]), truth["offsets"]))
-    return {"offsets_mm": float(np.mean(ours)) if ours else None, "zero_mm": float(np.mean(zero)) if zero else None,
-            "sequences": len(names)}
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"unknown protocol {protocol!r} (expected one of {list(PROTOCOLS)})")
+    truth = read_truth(run, name)
+    src = read_fit(run, name) if protocol == "fitted" else truth
+    return {"theta": src["theta"], "trans": src["trans"], "beta": src["beta"], "target": src["offsets"],
+            "truth": truth["offsets"]}
 
 
-def errors_table(run, body, models: dict, groups: dict) -> list[dict]:
-    """Mean offset and posed-vertex error (mm) against the simulator's truth, per model and split (frame-weighted)."""
-    from jsoft.body import skin
-    from jsoft.data.store import read_truth
-    from jsoft.metrics import vertex_error_mm
+def score(run, body, models: dict, names, protocol: str) -> dict:
+    """Per-sequence measures (`jsoft.metrics.sequence_metrics`) of models under a protocol.
 
-    pose = jax.jit(lambda b, th, tr, off: skin(body, b, th, tr, off))
-    rows = []
-    for split, names in groups.items():
-        if not names:
-            continue
-        acc = {m: [0.0, 0.0, 0] for m in models}
-        for name in names:
-            t = read_truth(run, name)
-            truth_posed = np.asarray(pose(t["beta"], t["theta"], t["trans"], t["offsets"]))
-            for m, fn in models.items():
-                pred = fn(t["theta"], t["trans"], t["beta"])
-                posed = np.asarray(pose(t["beta"], t["theta"], t["trans"], pred))
-                n = len(pred)
-                acc[m][0] += vertex_error_mm(pred, t["offsets"]) * n
-                acc[m][1] += vertex_error_mm(posed, truth_posed) * n
-                acc[m][2] += n
-        for m, (o, v, n) in acc.items():
-            rows.append({"model": m, "split": split, "offsets_mm": o / n, "vertices_mm": v / n, "frames": n})
-    return rows
+    models: {name: [model under test per seed]} (one entry for a model without seeds). Returns {"names",
+    "frames" (N,), "values": {model: {measure: (S, N)}}}.
+    """
+    from jsoft.body.regions import paint
+    from jsoft.metrics import sequence_metrics, soft_mask
+
+    regions = paint(body)
+    values = {m: {} for m in models}
+    frames = []
+    for j, name in enumerate(names):
+        d = protocol_data(run, name, protocol)
+        frames.append(len(d["target"]))
+        mask = soft_mask(d["truth"])
+        for m, fns in models.items():
+            for s, fn in enumerate(fns):
+                row = sequence_metrics(fn(d["theta"], d["trans"], d["beta"]), d["target"], mask, regions.label,
+                                       regions.names, FPS)
+                for k, v in row.items():
+                    values[m].setdefault(k, np.full((len(fns), len(names)), np.nan))[s, j] = v
+    return {"names": list(names), "frames": np.asarray(frames, np.float64), "values": values}
+
+
+def summarise(scores: dict, groups: dict, seed: int = 0) -> dict:
+    """Means with 95 % bootstrap intervals per model and group, and the wins (`jsoft.stats`).
+
+    Returns {"models": {model: {group: {"mean", "ci95", "measures": {measure: {"mean", "ci95"}}}}}, "wins":
+    [{"group", "measure", "better", "worse", "difference", "ci95"}]}: "mean"/"ci95" are the whole-body
+    error in mm; a win is a paired difference (better - worse) whose interval lies below zero. Groups
+    are frame-weighted over their sequences; "all" pools every sequence scored.
+    """
+    from jsoft.stats import bootstrap_ci, paired
+
+    index = {n: i for i, n in enumerate(scores["names"])}
+    groups = {g: [index[n] for n in names if n in index] for g, names in groups.items()}
+    groups = {g: idx for g, idx in dict(groups, all=list(range(len(index)))).items() if idx}
+    cell = lambda v, idx: dict(zip(("mean", "ci95"), bootstrap_ci(v[:, idx], scores["frames"][idx], seed=seed)))  # noqa: E731
+    out = {"models": {}, "wins": []}
+    for m, measures in scores["values"].items():
+        out["models"][m] = {}
+        for g, idx in groups.items():
+            stats = {k: cell(v, idx) for k, v in measures.items() if np.isfinite(v[:, idx]).all()}
+            out["models"][m][g] = {"mean": stats["mean_mm"]["mean"], "ci95": list(stats["mean_mm"]["ci95"]),
+                                   "measures": {k: {"mean": c["mean"], "ci95": list(c["ci95"])} for k, c in stats.items()}}
+    models = list(scores["values"])
+    for g, idx in groups.items():
+        for k in WIN_MEASURES:
+            for a in models:
+                for b in models:
+                    if a == b:
+                        continue
+                    diff = paired(scores["values"][a][k][:, idx], scores["values"][b][k][:, idx])
+                    mean, (lo, hi) = bootstrap_ci(diff, scores["frames"][idx], seed=seed)
+                    if hi < 0:
+                        out["wins"].append({"group": g, "measure": k, "better": a, "worse": b, "difference": mean,
+                                            "ci95": [lo, hi]})
+    return out
+
+
+def selection_score(run, body, model, names) -> float | None:
+    """The score every tuned choice is selected on: whole-body mean error (mm) of one model under test on
+    the (validation) sequences `names`, fitted protocol, frame-weighted. None without sequences."""
+    if not names:
+        return None
+    s = score(run, body, {"model": [model]}, names, "fitted")
+    from jsoft.stats import weighted_mean
+
+    return weighted_mean(s["values"]["model"]["mean_mm"], s["frames"])
 
 
 def speed_curves(run, body, models: dict, names, beta1, frames: int, batch: int = 8) -> dict:

@@ -15,7 +15,7 @@ pytestmark = pytest.mark.slow
 
 def test_all_on_quick_config_writes_the_report(tmp_path):
     run = tmp_path / "quick"
-    assert main(["all", "--config", "experiments/configs/quick.yaml", "--out", str(run)]) == 0
+    assert main(["all", "--config", "experiments/configs/quick.yaml", "--out", str(run), "--seeds", "2"]) == 0
     metrics = json.loads((run / "metrics.json").read_text())
     assert {"data", "fit", "ae", "pose", "regress", "eval"} <= set(metrics)
     for key in ("frames", "subjects", "sequences"):
@@ -25,13 +25,19 @@ def test_all_on_quick_config_writes_the_report(tmp_path):
     assert {r["method"] for r in metrics["ae"]["table"]} == {"pca", "ae"}
     assert "mesh_error_mm" in metrics["pose"] and "train_s" in metrics["regress"]
     ev = metrics["eval"]
-    models = {r["model"] for r in ev["errors"]}
-    assert {"zero", "dyna", "raw_theta", "theta_bar", "transfer", "theta_bar_transfer", "gru_only", "full"} <= models
-    assert {r["split"] for r in ev["errors"]} <= {"new_motion", "new_body", "new_both"}
-    assert set(ev["speed_vs_beta1"]) >= {"beta1", "truth", "full", "dyna"}
+    assert ev["seeds"] == 2 and metrics["data"]["sequences"]["validation"]
+    for protocol in ("fitted", "truth"):
+        table = ev["protocols"][protocol]
+        assert {"zero", "dyna_phi", "dyna_beta", "paper", "paper_ar", "ours", "ours_transfer", "ours_raw_theta"} <= set(table["models"])
+        for groups in table["models"].values():
+            assert set(groups) <= {"new_motion", "new_body", "new_both", "all"}
+            assert all(c["ci95"][0] <= c["mean"] <= c["ci95"][1] for c in groups.values())
+        assert isinstance(table["wins"], list)
+    assert set(ev["speed_vs_beta1"]) >= {"beta1", "truth", "ours", "dyna_phi"}
     assert set(ev["runtime_ms"]) >= {"pose_encoder", "regressor", "decoder", "total"}
     report = (run / "report.md").read_text()
-    for section in ("## Claims", "## Errors on held-out data", "Table 1", "Figure 7", "Figure 8", "## Runtime"):
+    for section in ("## Claims", "## Protocol `fitted`", "## Protocol `truth`", "Wins", "## Training convergence",
+                    "Table 1", "Figure 7", "Figure 8", "## Runtime"):
         assert section in report, section
     for image in re.findall(r"\]\(([^)]+\.(?:png|gif))\)", report):
         assert (run / image).exists(), image

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from experiments.run import main
+from jsoft.data.store import read_splits, write_splits
 from run_fixture import make_run
 
 CONFIG = {
@@ -21,6 +22,10 @@ CONFIG = {
 def trained(tmp_path_factory):
     run = tmp_path_factory.mktemp("run")
     config = make_run(run, extra_config=CONFIG)
+    splits = read_splits(run)  # a validation part: a held-out body on a held-out motion
+    splits["sequences"]["test"].remove("t0_02_02")
+    splits["sequences"]["validation"] = ["t0_02_02"]
+    write_splits(run, splits)
     for stage in ("ae", "pose", "regress"):
         assert main([stage, "--config", str(config), "--out", str(run)]) == 0
     return run, config
@@ -38,7 +43,55 @@ def test_stages_write_models_and_metrics(trained):
     assert set(metrics["pose"]["excluded_clips"]) == {"09_06", "02_02", "09_01"}
     assert not set(metrics["pose"]["clips"]) & {"09_06", "02_02", "09_01"}
     assert metrics["regress"]["transferred_sequences"] > 0  # motion transfer made new sequences
-    assert np.isfinite(metrics["regress"]["held_out"]["offsets_mm"])
+    assert metrics["regress"]["validation"]["sequences"] == 1  # scored on validation, not on test
+    assert np.isfinite(metrics["regress"]["validation"]["offsets_mm"])
+    curve = metrics["ae"]["curves"]["AE 4"]  # convergence: train and validation error per step, PCA floor
+    assert len(curve["step"]) >= 2 and len(curve["validation_mm"]) == len(curve["step"]) and curve["floor_mm"] > 0
+    assert (run / "figures" / "ae_curves.png").exists()
+
+
+def test_sweep_scores_variants_on_validation(trained, capsys):
+    import argparse
+
+    from experiments.stages import sweep
+
+    run, config = trained
+    parser = argparse.ArgumentParser()
+    sweep.add_arguments(parser)
+    args = parser.parse_args(["--config", str(config), "--out", str(run), "--grid", "regress.ar_order=0,2"])
+    assert sweep.run(args) == 0
+    record = json.loads((run / "sweeps" / "ar_order.json").read_text())
+    assert [v["overrides"] for v in record["variants"]] == [{"ar_order": 0}, {"ar_order": 2}]
+    assert record["validation_sequences"] == ["t0_02_02"]
+    assert all(np.isfinite(v["validation_mm"]) and v["wall_s"] > 0 and v["config"]["ar_order"] in (0, 2)
+               for v in record["variants"])
+    assert record["best"]["validation_mm"] == min(v["validation_mm"] for v in record["variants"])
+    assert "best {'ar_order'" in capsys.readouterr().out
+    assert sweep.parse_grid(["transfer=true,false"]) == {"transfer": [True, False]}
+
+
+def test_ae_seeds_and_scores_with_intervals(trained):
+    from experiments.common import load_body, seed_dir
+    from jsoft import api
+    from jsoft.data.names import test_groups
+    from jsoft.evaluation import regressor_model, score, summarise, zero_model
+
+    run, config = trained
+    assert main(["ae", "--config", str(config), "--out", str(run), "--seeds", "2"]) == 0
+    assert (seed_dir(run, 1) / "soft_ae.msgpack").exists()
+    assert json.loads((run / "metrics.json").read_text())["ae"]["seeds"] == 2
+    body = load_body({"body": "default"})
+    params, _ = api.load(run / "model.msgpack")
+    models = {"zero": [zero_model(body)], "ours": [regressor_model(params)] * 2}
+    test = read_splits(run)["sequences"]["test"]
+    for protocol in ("fitted", "truth"):
+        s = score(run, body, models, test, protocol)
+        assert s["values"]["ours"]["mean_mm"].shape == (2, len(test))
+        out = summarise(s, test_groups(read_splits(run)))
+        cell = out["models"]["ours"]["all"]
+        assert cell["ci95"][0] <= cell["mean"] <= cell["ci95"][1]
+        assert {"soft_mm", "relative", "speed_error_mm_s", "power_2-6hz"} <= set(cell["measures"])
+        assert all(w["ci95"][1] < 0 for w in out["wins"])
 
 
 def test_finished_stage_is_not_redone(trained, capsys):

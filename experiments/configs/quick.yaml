@@ -41,6 +41,7 @@ regress:
   stride: 30
   subject_epochs: 2
 eval:
+  paper_epochs: 3
   beta1: [-2.5, -1.0, 0.5]
   speed_sequences: 1
   speed_frames: 60

@@ -43,6 +43,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     add_stage_arguments(parser)
     parser.add_argument("--sizes", default=None, help="comma-separated latent sizes to compare with PCA, e.g. 25,50,100")
+    parser.add_argument("--seeds", type=int, default=1,
+                        help="seeds of the pipeline's autoencoder (ae.latent): seed k>0 goes to seeds/<k>/soft_ae.msgpack")
 
 
 def split_test(splits: dict) -> dict:
@@ -96,7 +98,9 @@ def errors(reconstruct, deltas, rests, subj, faces, chunk: int = 512) -> dict:
 
 
 def train_ae(deltas, subj, rests, faces, a: dict, latent: int, seed: int, ckpt: Path | None, resume: bool, pca,
-             mesh=None):
+             mesh=None, curves: dict | None = None):
+    """(params, config, history) of one autoencoder; with curves {"train": (d, s, r), "validation": (d, s, r)}
+    (frames, subject index, rests) their mean vertex errors (mm) are recorded in history["val"] ~16 times."""
     from jsoft.models import soft_ae
     from jsoft.train import TrainConfig, fit
 
@@ -109,10 +113,20 @@ def train_ae(deltas, subj, rests, faces, a: dict, latent: int, seed: int, ckpt: 
     def loss_fn(p, batch, key):
         return soft_ae.loss(p, {"delta": batch["delta"], "rest": rests_j[batch["subject"]]}, key, config, faces_j)
 
-    tc = TrainConfig(epochs=a["epochs"], batch_size=min(a["batch_size"], len(deltas)), learning_rate=a["learning_rate"],
-                     seed=seed, checkpoint_every=1000, schedule="cosine", final_lr_scale=0.1)
+    batch = min(a["batch_size"], len(deltas))
+    steps = a["epochs"] * (len(deltas) // batch)
+    validate = None
+    if curves:
+        err = jax.jit(lambda p, d: jnp.sum(jnp.mean(jnp.linalg.norm(soft_ae.reconstruct(p, d) - d, axis=-1), -1)))
+
+        def validate(p):  # compiled once: the params are an argument
+            return {f"{k}_mm": 1000.0 * sum(float(err(p, jnp.asarray(d[i:i + 512]))) for i in range(0, len(d), 512)) / len(d)
+                    for k, (d, _, _) in curves.items()}
+    tc = TrainConfig(epochs=a["epochs"], batch_size=batch, learning_rate=a["learning_rate"],
+                     seed=seed, checkpoint_every=1000, schedule="cosine", final_lr_scale=0.1,
+                     validate_every=max(steps // 16, 1) if curves else 0)
     params, history = fit(loss_fn, params, {"delta": deltas, "subject": subj}, tc, ckpt_dir=ckpt, resume=resume,
-                          desc=f"ae-{latent}", mesh=mesh)
+                          desc=f"ae-{latent}", mesh=mesh, validate=validate)
     return params, config, history
 
 
@@ -139,23 +153,52 @@ def figure(table, path) -> None:
     plt.close(fig)
 
 
+def curve_figure(curves: dict, path, title: str, floor_label: str) -> None:
+    """Train and validation error vs step per model (curves {label: {"step", "train_mm", "validation_mm",
+    "floor_mm"}}), the floor (e.g. PCA of the same size) dashed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 3.6))
+    for i, (label, c) in enumerate(curves.items()):
+        color = f"C{i}"
+        ax.plot(c["step"], c["train_mm"], "-", color=color, alpha=0.6, label=f"{label} train")
+        ax.plot(c["step"], c["validation_mm"], "o-", ms=3, color=color, label=f"{label} validation")
+        if c.get("floor_mm") is not None:
+            ax.axhline(c["floor_mm"], color=color, linestyle="--", lw=1, label=f"{label} {floor_label}")
+    ax.set_xlabel("training step")
+    ax.set_ylabel("mean vertex error (mm)")
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=6, ncol=2)
+    fig.tight_layout()
+    from jsoft.viz.render import save_figure
+
+    save_figure(path, fig, dpi=120)
+    plt.close(fig)
+
+
+def _curve(history, floor) -> dict:
+    val = history.get("val", [])
+    return {"step": [v["step"] for v in val], "train_mm": [v["train_mm"] for v in val],
+            "validation_mm": [v["validation_mm"] for v in val], "floor_mm": floor}
+
+
 def run(args: argparse.Namespace) -> int:
-    from experiments.common import Timer, load_body, require, setup, update_metrics
-    from jsoft import api, distributed
+    from experiments.common import Timer, load_body, require, seed_dir, setup
     from jsoft.data.store import read_splits
-    from jsoft.models import pca as pca_lib
-    from jsoft.models import soft_ae
 
     cfg, run_dir = setup(args, "ae")
     require(run_dir, ["data/splits.json"], "data")
     require(run_dir, ["fit/summary.json"], "fit")
     out = run_dir / "soft_ae.msgpack"
-    if out.exists() and not args.force:
+    a = cfg["ae"]
+    done = out.exists() and not args.force
+    if done and all((seed_dir(run_dir, k) / "soft_ae.msgpack").exists() for k in range(1, args.seeds)):
         print(f"ae: {out} exists (use --force to retrain)")
         return 0
-    a = cfg["ae"]
-    sizes = [int(s) for s in args.sizes.split(",")] if args.sizes else list(a["sizes"])
-    sizes = sorted(set(sizes) | {a["latent"]})
     body = load_body(cfg)
     faces = np.asarray(body.faces)
     splits = read_splits(run_dir)
@@ -167,12 +210,59 @@ def run(args: argparse.Namespace) -> int:
             if names:
                 d, s, b = load_offsets(run_dir, names, 1)
                 tests[split] = (d, s, rest_of(body, b))
+        curves_data = None
+        if splits["sequences"]["validation"]:  # convergence curves: ~1000 frames each of train and validation
+            d, s, b = load_offsets(run_dir, splits["sequences"]["validation"], 1)
+            pick = lambda n: slice(None, None, max(n // 1000, 1))  # noqa: E731
+            curves_data = {"train": (deltas[pick(len(deltas))], subj[pick(len(deltas))], rests),
+                           "validation": (d[pick(len(d))], s[pick(len(d))], rest_of(body, b))}
+    if not done:
+        _compare(args, cfg, run_dir, body, faces, splits, deltas, subj, rests, tests, curves_data, t_load.s)
+    _extra_seeds(args, cfg, run_dir, faces, deltas, subj, rests, done)
+    return 0
+
+
+def _pca(cfg, deltas, width):
+    from jsoft.models import pca as pca_lib
+
+    return pca_lib.fit(jnp.asarray(deltas.reshape(len(deltas), -1)), min(width, len(deltas) - 1),
+                       key=jax.random.key(cfg["seed"]))
+
+
+def _extra_seeds(args, cfg, run_dir, faces, deltas, subj, rests, done: bool) -> None:
+    """Seeds 1..N-1 of the pipeline's autoencoder (`experiments.common.seed_dir`); metrics.json's ae.seeds."""
+    from experiments.common import read_metrics, seed_dir, seed_of, update_metrics
+    from jsoft import api, distributed
+
+    a = cfg["ae"]
+    todo = [k for k in range(1, args.seeds) if args.force or not (seed_dir(run_dir, k) / "soft_ae.msgpack").exists()]
+    pca_full = _pca(cfg, deltas, a["pca_dim_factor"] * max(sorted(set(a["sizes"]) | {a["latent"]}))) if todo else None
+    for k in todo:
+        folder = seed_dir(run_dir, k)
+        params, config, _ = train_ae(deltas, subj, rests, faces, a, a["latent"], seed_of(cfg, k),
+                                     folder / "logs" / f"ae_{a['latent']}_ckpt", not args.force, pca_full,
+                                     distributed.mesh_from_config(cfg))
+        if distributed.is_main():
+            api.save(folder / "soft_ae.msgpack", params, {"format": "jsoft-soft-ae-1", "config": config._asdict()})
+        print(f"ae: seed {k} of latent {a['latent']} -> {folder / 'soft_ae.msgpack'}")
+    if distributed.is_main() and "ae" in read_metrics(run_dir):
+        update_metrics(run_dir, "ae", dict(read_metrics(run_dir)["ae"], seeds=max(args.seeds, 1)))
+
+
+def _compare(args, cfg, run_dir, body, faces, splits, deltas, subj, rests, tests, curves_data, load_s) -> None:
+    """Table 1: each size's autoencoder against PCA on the test groups; the pipeline's size to soft_ae.msgpack."""
+    from experiments.common import Timer, update_metrics
+    from jsoft import api, distributed
+    from jsoft.models import pca as pca_lib
+    from jsoft.models import soft_ae
+
+    a = cfg["ae"]
+    sizes = [int(s) for s in args.sizes.split(",")] if args.sizes else list(a["sizes"])
+    sizes = sorted(set(sizes) | {a["latent"]})
     print(f"ae: {len(deltas)} training frames, test: " + ", ".join(f"{k} {len(v[0])}" for k, v in tests.items()))
-    width = a["pca_dim_factor"] * max(sizes)
     with Timer() as t_pca:
-        pca_full = pca_lib.fit(jnp.asarray(deltas.reshape(len(deltas), -1)), min(width, len(deltas) - 1),
-                               key=jax.random.key(cfg["seed"]))
-    table, timings, kept = [], {}, None
+        pca_full = _pca(cfg, deltas, a["pca_dim_factor"] * max(sizes))
+    table, timings, kept, curves = [], {}, None, {}
     for latent in sizes:
         pca_l = pca_lib.truncate(pca_full, latent)
         rec_pca = lambda d, p=pca_l: pca_lib.reconstruct(p, d.reshape(d.shape[0], -1)).reshape(d.shape)  # noqa: E731
@@ -183,7 +273,10 @@ def run(args: argparse.Namespace) -> int:
         with Timer() as t_train:
             params, config, history = train_ae(deltas, subj, rests, faces, a, latent, cfg["seed"],
                                                run_dir / "logs" / f"ae_{latent}_ckpt", not args.force, pca_full,
-                                               distributed.mesh_from_config(cfg))
+                                               distributed.mesh_from_config(cfg), curves_data)
+        if curves_data:
+            vd, vs, vr = curves_data["validation"]
+            curves[f"AE {latent}"] = _curve(history, errors(rec_pca, vd, vr, vs, faces)["mm"])
         rec_ae = lambda d, p=params: soft_ae.reconstruct(p, d)  # noqa: E731
         row_ae = {"method": "ae", "dim": latent}
         for split, (d, s, r) in tests.items():
@@ -200,14 +293,15 @@ def run(args: argparse.Namespace) -> int:
             kept = (params, config)
     params, config = kept
     if not distributed.is_main():  # every process trained the same replicated params; one writes them
-        return 0
-    api.save(out, params, {"format": "jsoft-soft-ae-1", "config": config._asdict()})
+        return
+    api.save(run_dir / "soft_ae.msgpack", params, {"format": "jsoft-soft-ae-1", "config": config._asdict()})
     (run_dir / "figures").mkdir(exist_ok=True)
     if tests:
         figure(table, run_dir / "figures" / "ae_vs_pca.png")
+    if curves:
+        curve_figure(curves, run_dir / "figures" / "ae_curves.png", "soft-tissue autoencoders (seed 0)", "PCA, validation")
     beats = all(
         r_ae[k] < r_pca[k] for r_pca, r_ae in zip(table[::2], table[1::2]) for k in r_pca if k.endswith("_mm"))
     update_metrics(run_dir, "ae", {"table": table, "latent": a["latent"], "ae_beats_pca_everywhere": beats,
-                                   "train_frames": int(len(deltas)), "timings": timings,
-                                   "load_s": t_load.s, "pca_s": t_pca.s})
-    return 0
+                                   "train_frames": int(len(deltas)), "timings": timings, "curves": curves,
+                                   "load_s": load_s, "pca_s": t_pca.s, "seeds": 1})

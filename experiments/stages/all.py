@@ -18,6 +18,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", default="experiments/configs/default.yaml", help="run config (YAML)")
     parser.add_argument("--out", default=None, help="run folder (default runs/<config name>)")
     parser.add_argument("--force", action="store_true", help="redo finished stages")
+    parser.add_argument("--seeds", type=int, default=1,
+                        help="seeds of the autoencoder at the pipeline's size and of every regressor row (data, fit "
+                             "and pose shared); passed to the stages that take --seeds")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -32,6 +35,8 @@ def run(args: argparse.Namespace) -> int:
         module.add_arguments(parser)  # the stage's own defaults for every option `all` does not pass
         argv = ["--config", args.config] + (["--out", args.out] if args.out else [])
         argv += ["--force"] if args.force else []
+        if "seeds" in vars(parser.parse_args(argv)):  # the stages whose models have seeds
+            argv += ["--seeds", str(args.seeds)]
         stage_args = parser.parse_args(argv)
         stage_args.stage = stage
         print(f"== {stage} ==", flush=True)

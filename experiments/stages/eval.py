@@ -10,7 +10,8 @@ import numpy as np
 
 DEFAULTS = {
     "eval": {
-        "variants": ["raw_theta", "theta_bar", "transfer", "theta_bar_transfer", "gru_only", "full"],
+        "variants": ["paper", "paper_ar", "ours", "ours_transfer", "ours_raw_theta"],
+        "paper_epochs": 100,  # the paper's regressor as published trains 100 epochs (batch 10)
         "dyna_latent": 50,
         "beta1": [-2.5, -2.0, -1.5, -1.0, -0.5, 0.0, 0.5],
         "speed_sequences": 2,  # test sequences for the speed-vs-beta[1] curve
@@ -22,24 +23,49 @@ DEFAULTS = {
     }
 }
 
-# Regressor switches of each ablation over the run's regress config: the pose input and motion transfer
-# (Figure 7), and the paper's regressor without our autoregressive path. "full" is the run's own model
-# (model.msgpack); a variant whose switches are the config's reuses it instead of training a copy.
+# Regressor rows over the run's regress config. "paper" is SoftSMPL's regressor as published (GRU alone,
+# theta_bar, motion transfer, batch 10, eval.paper_epochs epochs); each other row adds or removes one of
+# our changes. "ours" is the run's own model (model.msgpack); a row whose settings are the config's
+# reuses it instead of training a copy.
 VARIANTS = {
-    "raw_theta": {"raw_theta": True, "transfer": False},
-    "theta_bar": {"raw_theta": False, "transfer": False},
-    "transfer": {"raw_theta": True, "transfer": True},
-    "theta_bar_transfer": {"raw_theta": False, "transfer": True},
-    "gru_only": {"ar_order": 0},
-    "full": {},
+    "paper": {"ar_order": 0, "raw_theta": False, "transfer": True, "batch_size": 10},
+    "paper_ar": {"raw_theta": False, "transfer": True, "batch_size": 10},
+    "ours": {},
+    "ours_transfer": {"transfer": True},
+    "ours_raw_theta": {"raw_theta": True},
+}
+LABELS = {
+    "zero": "plain skinning (zero offsets)",
+    "dyna_phi": "Dyna-style AR(2), coefficients linear in phi: READS THE SIMULATOR'S fatness variable",
+    "dyna_beta": "Dyna-style AR(2), coefficients linear in beta[1] (no simulator variable)",
+    "paper": "the paper's regressor as published: GRU alone, theta_bar, motion transfer, batch 10",
+    "paper_ar": "the paper's regressor + our linear autoregressive path",
+    "ours": "ours: this run's regress config",
+    "ours_transfer": "ours + motion transfer",
+    "ours_raw_theta": "ours with raw theta instead of theta_bar",
 }
 FPS = 60.0  # the models' rate (jsoft.api.MODEL_FPS): renders are resampled to it
+
+
+DEFAULT_AR_ORDER = 4  # the AR path of "paper_ar" when the run's own model has none
+
+
+def variant_settings(cfg: dict, variant: str) -> dict:
+    """The overrides of a row over the run's regress settings (the paper's epochs and AR order resolved)."""
+    out = dict(VARIANTS[variant])
+    if variant.startswith("paper"):
+        out["epochs"] = cfg["eval"]["paper_epochs"]
+    if variant == "paper_ar":
+        out["ar_order"] = cfg["regress"]["ar_order"] or DEFAULT_AR_ORDER
+    return out
 
 
 def check_config(cfg: dict) -> str | None:
     unknown = [v for v in cfg["eval"]["variants"] if v not in VARIANTS]
     if unknown:
         return f"'eval.variants' has unknown {unknown} (expected some of {list(VARIANTS)})"
+    if cfg["eval"]["paper_epochs"] < 1:
+        return f"'eval.paper_epochs' = {cfg['eval']['paper_epochs']} (expected at least 1)"
     return None
 
 
@@ -47,6 +73,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from experiments.common import add_stage_arguments
 
     add_stage_arguments(parser)
+    parser.add_argument("--seeds", type=int, default=None,
+                        help="seeds of every regressor row (default: the autoencoder seeds the ae stage trained)")
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -60,11 +88,10 @@ def plot_speed(curves: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 3.6))
-    styles = {"truth": ("k", "-", "simulator truth"), "full": ("#d6278e", "-", "full (ours)"),
-              "transfer": ("#2a9d8f", "--", "motion transfer only"), "theta_bar": ("#e9c46a", "--", "theta_bar only"),
-              "theta_bar_transfer": ("#f4a261", "--", "theta_bar + transfer"),
-              "gru_only": ("#9b5de5", ":", "GRU only (paper's regressor)"),
-              "raw_theta": ("#8d99ae", ":", "raw theta"), "dyna": ("#1d3557", "-.", "Dyna-style baseline")}
+    styles = {"truth": ("k", "-", "simulator truth"), "ours": ("#d6278e", "-", "ours"),
+              "ours_transfer": ("#2a9d8f", "--", "ours + transfer"), "ours_raw_theta": ("#8d99ae", ":", "ours, raw theta"),
+              "paper": ("#9b5de5", ":", "paper's regressor"), "paper_ar": ("#f4a261", "--", "paper + AR path"),
+              "dyna_phi": ("#1d3557", "-.", "Dyna-style (phi)"), "dyna_beta": ("#457b9d", ":", "Dyna-style (beta)")}
     for key, (c, ls, label) in styles.items():
         if key in curves:
             ax.plot(curves["beta1"], curves[key], color=c, linestyle=ls, marker="o", ms=3, label=label)
@@ -140,40 +167,85 @@ def _table(rows, cols, fmt="{:.2f}") -> str:
     return head + body
 
 
+def _ci(c: dict) -> str:
+    return f"{c['mean']:.2f} [{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}]"
+
+
+GROUPS = ("new_motion", "new_body", "new_both", "all")
+MEASURES = {"soft_mm": "soft mm", "soft_p95_mm": "soft p95 mm", "relative": "relative", "speed_error_mm_s": "speed err mm/s",
+            "power_0-2hz": "power 0-2 Hz", "power_2-6hz": "power 2-6 Hz", "power_6-15hz": "power 6-15 Hz"}
+
+
+def protocol_section(name: str, what: str, summary: dict) -> list[str]:
+    """The report's tables of one protocol: whole-body and soft means with intervals, the other measures,
+    per-region p95, and the wins."""
+    models = summary["models"]
+    groups = [g for g in GROUPS if any(g in v for v in models.values())]
+    lines = [f"## Protocol `{name}`: {what}", "",
+             "Whole-body mean vertex error of the offsets, mm, mean [95 % bootstrap interval over test sequences "
+             "and seeds]:", ""]
+    rows = [{"model": m, **{g: _ci(v[g]) if g in v else "-" for g in groups}} for m, v in models.items()]
+    lines += [_table(rows, ["model"] + groups), "", "Soft region (vertices whose truth moves more than 1 mm on average):", ""]
+    rows = [{"model": m, **{g: _ci(v[g]["measures"]["soft_mm"]) if g in v else "-" for g in groups}} for m, v in models.items()]
+    lines += [_table(rows, ["model"] + groups), ""]
+    for g in groups:
+        rows = [{"model": m, **{label: v[g]["measures"][k]["mean"] for k, label in MEASURES.items()}}
+                for m, v in models.items() if g in v]
+        lines += [f"Other measures, `{g}` (relative: soft error / truth magnitude; speed err: |mean soft vertex speed "
+                  "- truth's|; power: predicted / truth power of the soft region in the band, 1 = the truth's):", "",
+                  _table(rows, ["model"] + list(MEASURES.values())), ""]
+    regions = sorted({k for v in models.values() for k in v["all"]["measures"] if k.startswith("p95_")})
+    rows = [{"model": m, **{r[4:-3]: v["all"]["measures"].get(r, {"mean": float("nan")})["mean"] for r in regions}}
+            for m, v in models.items()]
+    lines += ["95th percentile of the per-vertex error by region, mm (all test sequences):", "",
+              _table(rows, ["model"] + [r[4:-3] for r in regions], "{:.1f}"), ""]
+    wins = [w for w in summary["wins"] if w["measure"] in ("mean_mm", "soft_mm")]
+    lines += [f"Wins (paired difference better - worse whose 95 % interval excludes zero), {len(wins)}:", ""]
+    lines += [f"- {w['group']}, {w['measure']}: `{w['better']}` beats `{w['worse']}` by {-w['difference']:.2f} mm "
+              f"[{-w['ci95'][1]:.2f}, {-w['ci95'][0]:.2f}]" for w in wins] or ["- none"]
+    return lines + [""]
+
+
 def write_report(run: Path, metrics: dict, renders: dict, claims: list[str]) -> None:
+    from jsoft.evaluation import PROTOCOLS
     from jsoft.files import write_text
 
     ev = metrics["eval"]
+    sp = ev["splits"]
     lines = [f"# jsoft evaluation report: run `{run.name}`", "",
-             "Everything below is measured on this run's held-out data against the simulator's known truth "
-             "(see `metrics.json` for the numbers in machine-readable form).", "", "## Claims", ""]
+             f"Test sequences only, scored once after every choice was frozen on validation; {ev['seeds']} seed(s) "
+             "of every regressor row and of the autoencoder they decode with (data, fit and pose encoder shared). "
+             "Every error is a mean with its 95 % bootstrap interval over test sequences and seeds "
+             "(`jsoft.stats`); a difference is a win only when its paired interval excludes zero. "
+             "`metrics.json` holds every number.", "",
+             "Splits (`data/splits.json`), by subject and by motion: " + "; ".join(
+                 f"{k}: {v['sequences']} sequences, {v['subjects']} subjects" for k, v in sp.items()) + ". "
+             "Test groups: `new_motion` training subjects on motions no training subject performed; `new_body` "
+             "test subjects on training motions; `new_both` test subjects on held-out motions.", "",
+             "## Models", ""]
+    lines += [f"- `{m}`: {LABELS[m]}" + (f" ({ev['paper_epochs']} epochs)" if m.startswith("paper") else "")
+              for m in ev["protocols"]["fitted"]["models"]] + ["", "## Claims", ""]
     lines += [f"- {c}" for c in claims] + [""]
-    lines += ["## Errors on held-out data (mean per-vertex, mm)", "",
-              "`new_motion`: training subjects, motions they never performed; `new_body`: test subjects; "
-              "`new_both`: test subjects performing motions no training subject performed.", "",
-              "Models: `zero` plain skinning; `dyna` the Dyna-style AR(2) baseline; `full` this run's model (its "
-              "`regress` config; a variant with the same switches is that model); the others retrain it with: "
-              "`raw_theta` raw joint rotations instead of theta_bar, no motion transfer; `theta_bar` theta_bar, no "
-              "transfer; `transfer` raw rotations with transfer; `theta_bar_transfer` theta_bar with transfer (the "
-              "paper's recipe); `gru_only` without the linear autoregressive path (the paper's regressor).", ""]
-    splits = sorted({r["split"] for r in ev["errors"]})
-    models = list(dict.fromkeys(r["model"] for r in ev["errors"]))
-    rows = []
-    for m in models:
-        row = {"model": m}
-        for s in splits:
-            hit = [r for r in ev["errors"] if r["model"] == m and r["split"] == s]
-            row[f"{s} offsets"] = hit[0]["offsets_mm"] if hit else "-"
-            row[f"{s} vertices"] = hit[0]["vertices_mm"] if hit else "-"
-        rows.append(row)
-    lines += [_table(rows, ["model"] + [f"{s} {k}" for s in splits for k in ("offsets", "vertices")]), ""]
+    for name, what in PROTOCOLS.items():
+        lines += protocol_section(name, what, ev["protocols"][name])
+    if ev.get("sweeps"):
+        lines += ["## Sweeps (validation only)", "", "`python -m experiments.run sweep` records "
+                  "(`sweeps/<name>.json`); score: validation mean vertex error, fitted protocol.", ""]
+        lines += [f"- `{s['name']}`: best {s['best']['overrides']} at {s['best']['validation_mm']:.3f} mm; "
+                  + ", ".join(f"{v['overrides']}: {v['validation_mm']:.3f}" for v in s["variants"]) for s in ev["sweeps"]]
+        lines += [""]
+    curves = [f for f in ("ae_curves.png", "regress_curves.png") if (run / "figures" / f).exists()]
+    if curves:
+        lines += ["## Training convergence", "", "Train and validation vertex error against the training step; dashed: "
+                  "the PCA subspace of the same size (autoencoders) and the autoencoder's reconstruction floor "
+                  "(regressor).", ""] + [f"![{f}](figures/{f})" for f in curves] + [""]
     if "ae" in metrics:
         lines += ["## Soft-tissue subspace: autoencoder vs PCA (Table 1)", "",
                   _table(metrics["ae"]["table"], ["method", "dim"] + [k for k in metrics["ae"]["table"][0] if k.endswith("_mm")]),
                   "", "![AE vs PCA](figures/ae_vs_pca.png)", ""]
     lines += ["## Generalisation to new shapes (Figure 7)", "",
               "Mean vertex speed of the offsets (mm/s) as beta[1] goes from heavy to thin, averaged over "
-              f"{len(ev['speed_sequences'])} test sequences ({', '.join(ev['speed_sequences'])}).", "",
+              f"{len(ev['speed_sequences'])} test sequences ({', '.join(ev['speed_sequences'])}), seed 0.", "",
               _table([{"beta1": b, **{k: ev["speed_vs_beta1"][k][i] for k in ev["speed_vs_beta1"] if k != "beta1"}}
                       for i, b in enumerate(ev["speed_vs_beta1"]["beta1"])],
                      ["beta1"] + [k for k in ev["speed_vs_beta1"] if k != "beta1"], "{:.1f}"), "",
@@ -197,57 +269,51 @@ def write_report(run: Path, metrics: dict, renders: dict, claims: list[str]) -> 
     if rt.get("frames_per_s"):
         lines += ["Many avatars at once (`jsoft.apply`), avatar-frames per second: "
                   + ", ".join(f"{n}: {v:,.0f}" for n, v in rt["frames_per_s"].items()) + ".", ""]
-    if "dyna" in ev:
-        lines += ["## Dyna-style baseline", "", f"Ridge weight {ev['dyna']['ridge']} chosen on free-running rollouts "
-                  f"(rollout error on training sequences {ev['dyna']['rollout_mm']:.2f} mm).", ""]
+    for key in ("dyna_phi", "dyna_beta"):
+        if key in ev.get("dyna", {}):
+            d = ev["dyna"][key]
+            lines += [f"`{key}`: ridge weight {d['ridge']} chosen on free-running rollouts of training sequences "
+                      f"(rollout error {d['rollout_mm']:.2f} mm).", ""]
     write_text(run / "report.md", "\n".join(lines))
 
 
-def claims_of(errors, curves) -> list[str]:
+def claims_of(summary: dict, curves: dict) -> list[str]:
+    """The headline comparisons under the paper's protocol, each with its interval and verdict, and Figure 7's."""
     out = []
-
-    def err(model, split):
-        hit = [r for r in errors if r["model"] == model and r["split"] == split]
-        return hit[0]["offsets_mm"] if hit else None
-
-    for split in ("new_motion", "new_body", "new_both"):
-        f, z, d = err("full", split), err("zero", split), err("dyna", split)
-        if f is None:
+    models, wins = summary["models"], {(w["group"], w["measure"], w["better"], w["worse"]) for w in summary["wins"]}
+    for g in GROUPS:
+        if "ours" not in models or g not in models["ours"]:
             continue
-        verdict = "reproduced" if (z is None or f < z) and (d is None or f < d) else "NOT reproduced"
-        out.append(f"{split}: full model {f:.2f} mm vs zero offsets {z:.2f} mm and Dyna-style {d:.2f} mm: {verdict}.")
-    for m in ("full", "dyna", "truth"):
+        for other in ("paper", "dyna_phi", "dyna_beta", "zero"):
+            if other not in models or g not in models[other]:
+                continue
+            for k in ("mean_mm", "soft_mm"):
+                a, b = models["ours"][g]["measures"][k], models[other][g]["measures"][k]
+                verdict = ("win" if (g, k, "ours", other) in wins else "loss" if (g, k, other, "ours") in wins
+                           else "no significant difference")
+                out.append(f"fitted protocol, {g}, {k}: ours {_ci(a)} vs {other} {_ci(b)}: {verdict}.")
+    for m in ("ours", "dyna_phi", "truth"):
         if m in curves:
             c = np.asarray(curves[m])
             mono = bool(np.all(np.diff(c) <= 1e-6))
             out.append(f"speed vs beta[1], {m}: {c[0]:.1f} mm/s at beta1 = {curves['beta1'][0]} to {c[-1]:.1f} mm/s at "
                        f"{curves['beta1'][-1]} (range ratio {c.max() / max(c.min(), 1e-9):.2f}), "
-                       f"{'monotone' if mono else 'not monotone'}.")
-    if "full" in curves and "dyna" in curves:
-        span = {m: max(curves[m]) - min(curves[m]) for m in ("full", "dyna", "truth") if m in curves}
-        ratio = {m: max(curves[m]) / max(min(curves[m]), 1e-9) for m in span}
-        truth = f", simulator truth {span['truth']:.1f} mm/s (x{ratio['truth']:.2f})" if "truth" in span else ""
-        out.append(f"range of speeds (max - min, and max / min): full {span['full']:.1f} mm/s (x{ratio['full']:.2f}) "
-                   f"vs Dyna-style {span['dyna']:.1f} mm/s (x{ratio['dyna']:.2f}){truth}: "
-                   f"{'wider' if span['full'] > span['dyna'] else 'NOT wider'} in mm/s, "
-                   f"{'wider' if ratio['full'] > ratio['dyna'] else 'NOT wider'} as a ratio.")
-        if span["full"] <= span["dyna"]:
-            out.append("(The Dyna-style baseline's coefficients are linear in the simulator's own fatness variable "
-                       "phi, which sets the simulated tissue's thickness and frequencies, so its "
-                       "range follows the simulator's rather than being attenuated as in the paper; compare each "
-                       "range with the truth's.)")
+                       f"{'monotone' if mono else 'not monotone'} (seed 0, no interval).")
     return out
 
 
 def run(args: argparse.Namespace) -> int:
+    import glob
+    import json
     import platform
 
-    from experiments.common import Timer, load_body, read_metrics, require, setup, train_regressor_variant, update_metrics
+    from experiments.common import (Timer, load_body, read_metrics, require, seed_dir, setup, train_regressor_variant,
+                                    training_records, update_metrics)
     from jsoft import api, distributed
     from jsoft.data import names
-    from jsoft.data.sequences import sequence_records
     from jsoft.data.store import read_splits
-    from jsoft.evaluation import dyna_model, errors_table, regressor_model, runtime_profile, speed_curves, zero_model
+    from jsoft.errors import StageOrderError
+    from jsoft.evaluation import PROTOCOLS, dyna_model, regressor_model, runtime_profile, score, speed_curves, summarise, zero_model
 
     cfg, run_dir = setup(args, "eval")
     for path, stage in (("data/splits.json", "data"), ("fit/summary.json", "fit"), ("soft_ae.msgpack", "ae"),
@@ -257,42 +323,50 @@ def run(args: argparse.Namespace) -> int:
         print(f"eval: {run_dir / 'report.md'} exists (use --force to redo)")
         return 0
     e = cfg["eval"]
+    seeds = args.seeds or read_metrics(run_dir).get("ae", {}).get("seeds", 1)
+    for k in range(1, seeds):
+        if not (seed_dir(run_dir, k) / "soft_ae.msgpack").exists():
+            raise StageOrderError(f"{run_dir}: no autoencoder of seed {k}; run `python -m experiments.run ae --seeds {seeds}` first")
     body = load_body(cfg)
     splits = read_splits(run_dir)
     groups = names.test_groups(splits)
     timings = {}
-    # Ablations share the per-sequence descriptors and the transferred sequences with the full model.
-    models = {"zero": zero_model(body)}
-    with Timer() as t:
-        dyna, dyna_report = dyna_model(run_dir, body, splits["sequences"]["train"], e["dyna_latent"], cfg["seed"])
-    models["dyna"] = dyna
-    timings["dyna_fit_s"] = t.s
-    records, transfer_redone = None, False
-    for variant in e["variants"]:
-        same = all(cfg["regress"][k] == v for k, v in VARIANTS[variant].items())
-        path = run_dir / "model.msgpack" if same else run_dir / "ablations" / variant / "model.msgpack"
-        if not path.exists() or args.force and not same:
-            if records is None:
-                soft, _ = api.load(run_dir / "soft_ae.msgpack")
-                pose, _ = api.load(run_dir / "pose_ae.msgpack")
-                records = sequence_records(run_dir, splits["sequences"]["train"], body, soft, pose,
-                                           cfg["regress"]["mirror"])
-            print(f"eval: training ablation '{variant}'", flush=True)
-            with Timer() as t:
-                train_regressor_variant(run_dir, cfg, body, VARIANTS[variant], path.parent, force=args.force,
-                                        records=records, redo_transfer=args.force and not transfer_redone)
-            transfer_redone |= args.force and dict(cfg["regress"], **VARIANTS[variant])["transfer"]
-            timings[f"{variant}_train_s"] = t.s
-        params, _ = api.load(path)
-        models[variant] = regressor_model(params)
+    models, dyna_reports = {"zero": [zero_model(body)]}, {}
+    for shape in ("phi", "beta"):
+        with Timer() as t:
+            fn, dyna_reports[f"dyna_{shape}"] = dyna_model(run_dir, body, splits["sequences"]["train"], e["dyna_latent"],
+                                                           cfg["seed"], shape)
+        models[f"dyna_{shape}"] = [fn]
+        timings[f"dyna_{shape}_fit_s"] = t.s
+    models.update({v: [] for v in e["variants"]})
+    for k in range(seeds):
+        records, redone = None, False  # seed k's records and transferred sequences, shared by its rows
+        for variant in e["variants"]:
+            over = variant_settings(cfg, variant)
+            same = all(cfg["regress"][key] == v for key, v in over.items())
+            folder = seed_dir(run_dir, k)
+            path = folder / "model.msgpack" if same else folder / "ablations" / variant / "model.msgpack"
+            if not path.exists() or args.force and not (same and k == 0):
+                records = records or training_records(run_dir, cfg, body, k)
+                print(f"eval: training '{variant}' seed {k}", flush=True)
+                with Timer() as t:
+                    train_regressor_variant(run_dir, cfg, body, over, path.parent, force=args.force, records=records,
+                                            redo_transfer=args.force and not redone, k=k)
+                redone |= args.force and dict(cfg["regress"], **over)["transfer"]
+                timings[f"{variant}_seed{k}_train_s"] = t.s
+            params, _ = api.load(path)
+            models[variant].append(regressor_model(params))
     if not distributed.is_main():  # the variants are trained on every process; one evaluates and writes
         return 0
-    with Timer() as t:
-        errors = errors_table(run_dir, body, models, groups)
-    timings["errors_s"] = t.s
+    protocols = {}
+    for protocol in PROTOCOLS:
+        with Timer() as t:
+            scores = score(run_dir, body, models, splits["sequences"]["test"], protocol)
+            protocols[protocol] = summarise(scores, groups, cfg["seed"])
+        timings[f"score_{protocol}_s"] = t.s
     speed_names = (groups["new_body"] + groups["new_both"] + groups["new_motion"])[: e["speed_sequences"]]
     with Timer() as t:
-        curves = speed_curves(run_dir, body, {k: v for k, v in models.items() if k != "zero"}, speed_names,
+        curves = speed_curves(run_dir, body, {k: v[0] for k, v in models.items() if k != "zero"}, speed_names,
                               e["beta1"], e["speed_frames"])
     timings["speed_s"] = t.s
     full, _ = api.load(run_dir / "model.msgpack")
@@ -305,10 +379,16 @@ def run(args: argparse.Namespace) -> int:
         renders = render_clips(full, body, e["render_clips"], e["render_frames"], e["gif_frames"], run_dir / "renders",
                                cfg["data"]["mocap"])
     timings["render_s"] = t.s
-    part = {"errors": errors, "speed_vs_beta1": curves, "speed_sequences": speed_names, "runtime_ms": runtime,
-            "dyna": dyna_report, "groups": {k: len(v) for k, v in groups.items()}, "timings": timings}
+    sweeps = [json.loads(Path(p).read_text()) for p in sorted(glob.glob(str(run_dir / "sweeps" / "*.json")))]
+    split_counts = {part: {"sequences": len(splits["sequences"][part]), "subjects": len(splits["subjects"].get(part, []))}
+                    for part in ("train", "validation", "test")}
+    part = {"seeds": seeds, "protocols": protocols, "labels": {m: LABELS[m] for m in models},
+            "paper_epochs": e["paper_epochs"], "splits": split_counts,
+            "sweeps": [{k: s[k] for k in ("name", "best", "variants")} for s in sweeps],
+            "speed_vs_beta1": curves, "speed_sequences": speed_names, "runtime_ms": runtime,
+            "dyna": dyna_reports, "groups": {k: len(v) for k, v in groups.items()}, "timings": timings}
     metrics = update_metrics(run_dir, "eval", part)
-    claims = claims_of(errors, curves)
+    claims = claims_of(protocols["fitted"], curves)
     write_report(run_dir, metrics, renders, claims)
     print("\n".join(["eval:"] + claims))
     return 0

@@ -52,9 +52,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from experiments.common import load_body, require, setup, train_regressor_variant, update_metrics
-    from jsoft import api
     from jsoft.data.store import read_splits
-    from jsoft.evaluation import held_out_error
+    from jsoft.evaluation import regressor_model, selection_score, zero_model
+    from jsoft import api
 
     cfg, run_dir = setup(args, "regress")
     require(run_dir, ["data/splits.json"], "data")
@@ -68,10 +68,14 @@ def run(args: argparse.Namespace) -> int:
     report = train_regressor_variant(run_dir, cfg, body, force=args.force)
     if not report:  # not the main process
         return 0
+    # Scored on validation, never on test: test numbers are the eval stage's, once the choices are frozen.
+    val = read_splits(run_dir)["sequences"]["validation"]
     model, _ = api.load(run_dir / "model.msgpack")
-    splits = read_splits(run_dir)
-    report["held_out"] = held_out_error(run_dir, model, splits["sequences"]["test"])
+    report["validation"] = {"offsets_mm": selection_score(run_dir, body, regressor_model(model), val),
+                            "zero_mm": selection_score(run_dir, body, zero_model(body), val), "sequences": len(val)}
     update_metrics(run_dir, "regress", report)
-    print(f"regress: held-out offsets {report['held_out']['offsets_mm']:.2f} mm (zero offsets "
-          f"{report['held_out']['zero_mm']:.2f} mm), trained in {report['train_s']:.0f} s")
+    v = report["validation"]
+    print(f"regress: trained in {report['train_s']:.0f} s; " + (
+        f"validation offsets {v['offsets_mm']:.2f} mm (zero offsets {v['zero_mm']:.2f} mm, fitted protocol)"
+        if val else "no validation sequences"))
     return 0
