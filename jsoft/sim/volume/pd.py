@@ -1,0 +1,307 @@
+"""Projective Dynamics (Bouaziz et al. 2014) for the flesh layer: one implicit-Euler step, batched.
+
+Per step of length h, with free node positions x, velocities v and the kinematic nodes already moved to
+their new positions (docs/measurements/volume.md):
+
+    minimise  1/(2 h^2) |x+ - y|_M^2 + sum_t w_t / 2 |F_t(x+) - P_t(F_t(x+))|^2,   y = x + h v + h^2 a_ext
+
+by local / global alternation. Local: per tet the deformation gradient F = Ds Dm^-1 is projected onto
+  - rotations (corotational / ARAP shear term, w = 2 mu V): the rotation of F's polar decomposition, by
+    scaled Newton iterations X <- (g X + X^-T / g) / 2 at the start and then warm-started rotation
+    refinements (no SVD; they stay proper rotations when a tet inverts);
+  - unit volume (near-incompressibility, w = lambda V / gamma): F J~^-gamma, where J~ is det F averaged
+    over the tet's nodes (average-nodal-pressure / F-bar: per-tet volume constraints lock a prism layer,
+    there are two tets per degree of freedom). gamma = 1/3 is the projection onto det = 1; a larger gamma
+    over-relaxes it (a smaller weight in the global matrix for the same stiffness), but at 2/3 the
+    iterations of thin, stiff tets oscillate with a factor near -1 and blew up (measured).
+Global: (M (1 + alpha h) / h^2 + (1 + beta / h) L) x+ = rhs, L = sum_t w_t G_t^T G_t, a constant matrix per
+body shape whose dense inverse is computed once and applied as one matmul for all sequences. Damping is
+Rayleigh-style (alpha M + beta L) on the velocity RELATIVE to the skinned motion (`vhat`), so a body that
+moves rigidly with its skeleton is not dragged. Optional Chebyshev acceleration of the iterations
+(Wang 2015). Layout: nodes (n, 3, N), tet matrices (T, 3, 3, N), sequences LAST (contiguous gathers).
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.linalg
+import scipy.sparse
+
+from jsoft.body.geometry import _incidence
+
+
+class Params(NamedTuple):
+    """Static solver settings (hashable). h: step, s; iterations: local/global passes per step; alpha
+    (1/s), beta (s): Rayleigh coefficients; gamma: volume-projection exponent; chebyshev: spectral radius
+    estimate rho for the acceleration (0 = off), started after `delay` plain iterations; polar: rotation
+    refinement steps per local step (warm-started, `extract_rotation`)."""
+
+    h: float
+    iterations: int = 10
+    alpha: float = 0.0
+    beta: float = 0.0
+    gamma: float = 1.0 / 3.0
+    chebyshev: float = 0.0
+    delay: int = 2
+    polar: int = 2
+    average: bool = False
+
+
+class System(NamedTuple):
+    """Per-shape solver arrays (jnp, no sequence axis). Nodes are numbered free first (n_f of them).
+
+    tets (T, 4) int32; grad (T, 4, 3) shape-function gradients g_c (F = sum_c x_c g_c^T); w_shear,
+    w_volume (T,) PD weights; node_tets (n, D) tet ids of each node (padding T), node_w (n, D) their rest
+    volume share (rows sum to 1); corners (n_f, E) positions in the flattened (T, 4) corner array
+    (padding 4T); mass (n_f,) kg; k_inv (n_f, n_f) inverse of the global matrix; group (T,) int32 and
+    group_volume (G,) m^3 for per-region volume bookkeeping.
+    """
+
+    tets: jax.Array
+    grad: jax.Array
+    w_shear: jax.Array
+    w_volume: jax.Array
+    node_tets: jax.Array
+    node_w: jax.Array
+    corners: jax.Array
+    mass: jax.Array
+    k_inv: jax.Array
+    volume: jax.Array
+    group: jax.Array
+    group_volume: jax.Array
+
+
+def gradients(rest_inv) -> np.ndarray:
+    """(T, 3, 3) Dm^-1 -> (T, 4, 3) g_c: rows of Dm^-1 for corners 1..3, minus their sum for corner 0."""
+    g = np.asarray(rest_inv)
+    return np.concatenate([-g.sum(1, keepdims=True), g], axis=1)
+
+
+def laplacian(tets, grad, weight, num_nodes: int) -> scipy.sparse.csr_matrix:
+    """The scalar PD matrix L = sum_t w_t G_t^T G_t, (n, n) sparse: L_ab = sum_t w_t g_a . g_b."""
+    gg = np.einsum("tai,tbi->tab", grad, grad) * np.asarray(weight)[:, None, None]
+    rows = np.repeat(tets, 4, axis=1).ravel()
+    cols = np.tile(tets, (1, 4)).ravel()
+    return scipy.sparse.coo_matrix((gg.ravel(), (rows, cols)), shape=(num_nodes, num_nodes)).tocsr()
+
+
+def build_system(rest_nodes, tets, num_free: int, mu, lam, density: float, params: Params, group=None,
+                 num_groups: int = 1) -> System:
+    """Solver arrays of one shape: rest_nodes (n, 3) in solver order (free nodes first), tets (T, 4) of
+    positive volume in that numbering, mu / lam (T,) Lame parameters, Pa; density kg/m^3."""
+    x = np.asarray(rest_nodes, np.float64)
+    tets = np.asarray(tets, np.int32)
+    n = len(x)
+    dm = np.stack([x[tets[:, c]] - x[tets[:, 0]] for c in (1, 2, 3)], axis=-1)
+    vol = np.linalg.det(dm) / 6.0
+    grad = gradients(np.linalg.inv(dm))
+    w_s = 2.0 * np.asarray(mu, np.float64) * vol
+    w_v = np.asarray(lam, np.float64) * vol / params.gamma
+    node_mass = np.bincount(tets.ravel(), np.repeat(density * vol / 4.0, 4), minlength=n)
+    if (node_mass[:num_free] <= 0).any():
+        raise ValueError("a free node belongs to no tet")
+    h = params.h
+    lap = laplacian(tets, grad, w_s + w_v, n)[:num_free, :num_free].toarray()
+    k = (1.0 + params.beta / h) * lap
+    k[np.diag_indices(num_free)] += node_mass[:num_free] * (1.0 + params.alpha * h) / h ** 2
+    k_inv = scipy.linalg.cho_solve(scipy.linalg.cho_factor(k), np.eye(num_free)) if num_free else k
+    flat = tets.ravel()
+    corner_table = _incidence(flat, n)  # positions in flat, padded with 4T
+    node_tets = np.where(corner_table < len(flat), corner_table // 4, len(tets)).astype(np.int32)
+    share = np.where(node_tets < len(tets), np.append(vol, 0.0)[node_tets], 0.0)
+    node_w = share / np.maximum(share.sum(1, keepdims=True), 1e-30)
+    group = np.zeros(len(tets), np.int32) if group is None else np.asarray(group, np.int32)
+    f32 = lambda a: jnp.asarray(np.asarray(a, np.float32))  # noqa: E731
+    return System(jnp.asarray(tets), f32(grad), f32(w_s), f32(w_v), jnp.asarray(node_tets), f32(node_w),
+                  jnp.asarray(corner_table[:num_free].astype(np.int32)), f32(node_mass[:num_free]), f32(k_inv),
+                  f32(vol), jnp.asarray(group), f32(np.bincount(group, vol, minlength=num_groups)))
+
+
+# ---------------------------------------------------------------------------------------------------
+# Batched 3x3 algebra, (T, 3, 3, N) with rows m[:, i]
+
+
+def _cross(a, b):
+    """Cross products of (T, 3, N) vectors."""
+    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
+    b0, b1, b2 = b[:, 0], b[:, 1], b[:, 2]
+    return jnp.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=1)
+
+
+def det3(m):
+    """(T, 3, 3, N) -> (T, N)."""
+    return jnp.sum(m[:, 0] * _cross(m[:, 1], m[:, 2]), axis=1)
+
+
+def cofactor(m):
+    """(T, 3, 3, N): det(m) m^-T, rows are cross products of the other two rows."""
+    return jnp.stack([_cross(m[:, 1], m[:, 2]), _cross(m[:, 2], m[:, 0]), _cross(m[:, 0], m[:, 1])], axis=1)
+
+
+def polar_rotation(f, iterations: int = 5):
+    """The rotation R of F = R S (T, 3, 3, N) by Frobenius-scaled Newton iterations X <- (g X + X^-T / g) / 2.
+
+    Quadratic convergence from X = F for any F with det F > 0; an inverted F converges to a reflection
+    (callers count det F <= 0 as inverted)."""
+    x = f
+    for _ in range(iterations):
+        c = cofactor(x)
+        d = jnp.sum(x[:, 0] * c[:, 0], axis=1)  # det
+        d = jnp.where(jnp.abs(d) > 1e-20, d, 1e-20)
+        inv_t = c / d[:, None, None]  # X^-T
+        g = jnp.sqrt(jnp.sqrt(jnp.sum(inv_t * inv_t, axis=(1, 2)) / jnp.maximum(jnp.sum(x * x, axis=(1, 2)), 1e-30)))
+        x = 0.5 * (g[:, None, None] * x + inv_t / g[:, None, None])
+    return x
+
+
+def _rows(m):
+    """(T, 3, 3, N) -> nested lists m[i][j] of (T, N) arrays (3x3 algebra is written out on components:
+    XLA on CPU fuses those into a few loops, where stacks over length-3 axes ran ~5x slower, measured).
+    Lists pass through."""
+    if isinstance(m, list):
+        return m
+    return [[m[:, i, j] for j in range(3)] for i in range(3)]
+
+
+def _array(m):
+    return jnp.stack([jnp.stack(row, 1) for row in m], 1)
+
+
+def _mm(a, b):
+    return [[a[i][0] * b[0][j] + a[i][1] * b[1][j] + a[i][2] * b[2][j] for j in range(3)] for i in range(3)]
+
+
+def _det(m):
+    return (m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0]))
+
+
+def _refine(f, r, iterations: int):
+    """Component form of `extract_rotation` on nested lists."""
+    for _ in range(iterations):
+        # omega = sum over columns i of r_i x f_i, divided by |sum_i r_i . f_i|
+        o = [sum(r[(c + 1) % 3][i] * f[(c + 2) % 3][i] - r[(c + 2) % 3][i] * f[(c + 1) % 3][i] for i in range(3))
+             for c in range(3)]
+        dot = jnp.abs(sum(r[c][i] * f[c][i] for c in range(3) for i in range(3)))
+        inv = 1.0 / (dot + 1e-9)
+        o = [oc * inv for oc in o]
+        w2 = o[0] * o[0] + o[1] * o[1] + o[2] * o[2]
+        small = w2 < 1e-18
+        w = jnp.sqrt(jnp.where(small, 1.0, w2))
+        k = [oc / w for oc in o]
+        sn = jnp.where(small, 0.0, jnp.sin(w))
+        cs = jnp.where(small, 0.0, 1.0 - jnp.cos(w))
+        # Rodrigues: I + sin K + (1 - cos) K^2, K^2 = k k^T - I
+        rot = [[(1.0 if i == j else 0.0) + cs * (k[i] * k[j] - (1.0 if i == j else 0.0)) for j in range(3)]
+               for i in range(3)]
+        rot[0][1], rot[1][0] = rot[0][1] - sn * k[2], rot[1][0] + sn * k[2]
+        rot[0][2], rot[2][0] = rot[0][2] + sn * k[1], rot[2][0] - sn * k[1]
+        rot[1][2], rot[2][1] = rot[1][2] - sn * k[0], rot[2][1] + sn * k[0]
+        r = _mm(rot, r)
+    return r
+
+
+def extract_rotation(f, r, iterations: int = 2):
+    """Refine a rotation guess r towards the rotation of F (Mueller et al. 2016), (T, 3, 3, N).
+
+    Each step turns r about omega = sum_i r_i x f_i / |sum_i r_i . f_i| (columns): r stays a proper
+    rotation for any F, inverted ones included (where the Newton polar decomposition would converge to a
+    reflection), and a warm start from the previous step's rotation needs one or two steps."""
+    return _array(_refine(_rows(f), _rows(r), iterations))
+
+
+def start_rotation(f, polar: int = 5, refine: int = 20):
+    """A first rotation per tet: the Newton polar rotation where det F > 0, else refined from identity."""
+    r = polar_rotation(f, polar)
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=f.dtype)[None, :, :, None], f.shape)
+    return extract_rotation(f, jnp.where((det3(f) > 0)[:, None, None], r, eye), refine)
+
+
+def deformation(xc, grad):
+    """F (T, 3, 3, N) from corner positions xc (T, 4, 3, N) and gradients (T, 4, 3): F = sum_c x_c g_c^T."""
+    return sum(xc[:, c, :, None, :] * grad[:, c, None, :, None] for c in range(4))
+
+
+def node_forces(sys: System, q):
+    """G^T q summed per free node: q (T, 3, 3, N) or nested lists -> (n_f, 3, N); corner force q g_c,
+    gathered through the node-to-corner table (no scatter)."""
+    q = _rows(q)
+    g = [[sys.grad[:, c, j][:, None] for j in range(3)] for c in range(4)]
+    per = jnp.stack([jnp.stack([q[i][0] * g[c][0] + q[i][1] * g[c][1] + q[i][2] * g[c][2] for i in range(3)], 1)
+                     for c in range(4)], 1)  # (T, 4, 3, N)
+    flat = per.reshape((-1,) + per.shape[2:])
+    flat = jnp.concatenate([flat, jnp.zeros((1,) + flat.shape[1:], flat.dtype)])
+    out = flat[sys.corners[:, 0]]
+    for e in range(1, sys.corners.shape[1]):
+        out = out + flat[sys.corners[:, e]]
+    return out
+
+
+def node_average(sys: System, per_tet):
+    """Rest-volume-weighted mean over each node's tets: (T, N) -> (n, N)."""
+    pad = jnp.concatenate([per_tet, jnp.zeros((1,) + per_tet.shape[1:], per_tet.dtype)])
+    return jnp.einsum("nd,ndk->nk", sys.node_w, pad[sys.node_tets])
+
+
+def _solve(sys: System, rhs):
+    n, c, k = rhs.shape
+    return (sys.k_inv @ rhs.reshape(n, c * k)).reshape(n, c, k)
+
+
+def local_targets(sys: System, par: Params, x_all, r):
+    """Per-tet weighted targets w_s R + w_v P_vol (T, 3, 3, N), det F (T, N) and the rotations R at x_all,
+    from the rotation guess r. Where J (or, with par.average, J~) is below 0.2 (a tet crushed or
+    inverted, e.g. by the skinning of a sharply bent joint) the volume target is R too."""
+    xc = x_all[sys.tets]  # (T, 4, 3, N)
+    g = [[sys.grad[:, c, j][:, None] for j in range(3)] for c in range(4)]
+    f = [[sum(xc[:, c, i] * g[c][j] for c in range(4)) for j in range(3)] for i in range(3)]
+    rr = _refine(f, _rows(r), par.polar)
+    j = _det(f)
+    j_bar = jnp.mean(node_average(sys, j)[sys.tets], axis=1) if par.average else j  # (T, N)
+    ok = j_bar > 0.2
+    scale = jnp.clip(j_bar, 0.2, 5.0) ** (-par.gamma)
+    ws, wv = sys.w_shear[:, None], sys.w_volume[:, None]
+    q = [[ws * rr[a][b] + wv * jnp.where(ok, f[a][b] * scale, rr[a][b]) for b in range(3)] for a in range(3)]
+    return q, j, rr
+
+
+def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r):
+    """One implicit-Euler step of every sequence.
+
+    x, v (n_f, 3, N) free positions / velocities; xk, xk_new (n_k, 3, N) kinematic positions at the start
+    and end of the step; vhat (n_f, 3, N) skinned velocity of the free nodes (the damping's reference);
+    a_ext (n_f, 3, N) external acceleration (gravity); r (T, 3, 3, N) the tets' rotations (warm start).
+    Returns (x+, v+, det F (T, N) at x+, rotations).
+    """
+    h = par.h
+    m = sys.mass[:, None, None]
+    w = (sys.w_shear + sys.w_volume)[:, None, None, None]
+    # The kinematic nodes' part of (1 + beta / h) L x+ moves to the right-hand side; stiffness damping
+    # adds beta L (x / h + vhat) over all nodes (vhat of a kinematic node is its own velocity).
+    x_kin = jnp.concatenate([jnp.zeros_like(x), xk_new])
+    const = -(1.0 + par.beta / h) * deformation(x_kin[sys.tets], sys.grad)
+    if par.beta:
+        ref = jnp.concatenate([x / h + vhat, xk / h + (xk_new - xk) / h])
+        const = const + par.beta * deformation(ref[sys.tets], sys.grad)
+    const = _rows(w * const)
+    y = x + h * v + h * h * a_ext
+    b = m * y / (h * h) + par.alpha * m * (x / h + vhat)
+
+    rho = par.chebyshev
+
+    def body(k, carry):
+        xf, x_prev, omega, rot = carry
+        q, _, rot = local_targets(sys, par, jnp.concatenate([xf, xk_new]), rot)
+        x_hat = _solve(sys, b + node_forces(sys, [[q[i][j] + const[i][j] for j in range(3)] for i in range(3)]))
+        if rho <= 0:
+            return x_hat, xf, omega, rot
+        omega = jnp.where(k < par.delay, 1.0, jnp.where(k == par.delay, 2.0 / (2.0 - rho * rho),
+                                                        4.0 / (4.0 - rho * rho * omega)))
+        return omega * (x_hat - x_prev) + x_prev, xf, omega, rot
+
+    x_new, _, _, r = jax.lax.fori_loop(0, par.iterations, body, (y, y, jnp.ones((), x.dtype), _rows(r)))
+    j = det3(deformation(jnp.concatenate([x_new, xk_new])[sys.tets], sys.grad))
+    return x_new, (x_new - x) / h, j, _array(r)

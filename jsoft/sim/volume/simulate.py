@@ -1,0 +1,423 @@
+"""The volumetric soft-tissue simulator: a tet flesh layer per body shape, Projective Dynamics per substep,
+one `lax.scan` over frames for a batch of sequences of that shape (docs/measurements/volume.md).
+
+Kinematics: node k of skin vertex i (any layer) follows vertex i's blended skinning, x^_k = A_i p_k + b_i.
+The inner-surface nodes and every node of a kinematic (stiff) vertex stay there; the others are simulated.
+A skin vertex ends at x_i, and its rest-space ground truth is Delta_i = A_i^-1 (x_i - A_i v_i - b_i), so
+LBS(v + Delta) = x exactly (LBS is affine in the rest vertex); kinematic vertices have Delta = 0 exactly.
+
+Forces: inertia (the inner surface moves, the flesh lags), the PD material (`jsoft.sim.volume.pd`), Rayleigh
+damping relative to the skinned motion, and gravity in the world frame about the rest-pose sag:
+a_ext = g - A_i g, so the template (a scan of a standing person, already sagged) is the equilibrium in the
+rest pose, and a posed body (bent forward, lying, arms up) sags by the difference.
+
+Material from the tissue painting (`jsoft.sim.tissue`): a fat layer of thickness h as a shear layer has
+its fundamental mode at f = c_s / (4 h), c_s = sqrt(mu / rho), so each soft vertex's design frequency f and
+thickness h give mu = rho (4 h f)^2; lambda follows from Poisson's ratio. Units: metres, seconds, Pa.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Iterator, Sequence
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jsoft.body import hostmath
+from jsoft.body.lbs import has_pose_correctives
+from jsoft.body.regions import Regions, paint, population_stats
+from jsoft.errors import InputError, NumericalError
+from jsoft.sim.core import GRAVITY
+from jsoft.sim.simulator import Chunk, Done, Job, lead_in_affines
+from jsoft.sim.tissue import TissueParams, tissue
+from jsoft.sim.volume import pd, tets
+
+
+@dataclasses.dataclass(frozen=True)
+class VolumeConfig:
+    """Static settings (hashable: changing one recompiles).
+
+    layers: prism layers between skin and inner surface; substeps, iterations: implicit-Euler steps per
+    frame and PD iterations per step; poisson: nu (lambda = 2 mu nu / (1 - 2 nu)); density kg/m^3;
+    min_thickness: the flesh under stiff skin, m (kinematic there, but the tets keep the layer closed);
+    fold: thickness <= fold x the local convex curvature radius; repair: at most this fraction of the soft
+    vertices may be made kinematic because a tet under them is inverted or flat at rest (more is an
+    InputError); mass_damping alpha 1/s, stiffness_damping beta s: Rayleigh; gamma, chebyshev: see
+    `pd.Params`; gravity: the world-frame term about the rest-pose sag; burn_in: lead-in frames (the
+    motion's point reflection about frame 0, as in the surface model) dropped from the output; chunk:
+    frames per compiled scan call; max_speed: |v| above this (m/s) or a non-finite value is a blow-up.
+    """
+
+    layers: int = 1
+    substeps: int = 2
+    iterations: int = 10
+    fps: float = 60.0
+    poisson: float = 0.45
+    density: float = 1000.0
+    min_thickness: float = 0.004
+    fold: float = 0.5
+    repair: float = 0.02
+    mass_damping: float = 0.0
+    stiffness_damping: float = 0.0
+    gamma: float = 1.0 / 3.0
+    chebyshev: float = 0.0
+    average: bool = False
+    gravity: bool = True
+    burn_in: int = 30
+    chunk: int = 60
+    max_speed: float = 30.0
+
+    def replace(self, **kw) -> VolumeConfig:
+        return dataclasses.replace(self, **kw)
+
+    def params(self) -> pd.Params:
+        return pd.Params(h=1.0 / (self.fps * self.substeps), iterations=self.iterations, alpha=self.mass_damping,
+                         beta=self.stiffness_damping, gamma=self.gamma, chebyshev=self.chebyshev,
+                         average=self.average)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Geometry and material of one shape
+
+
+class Layout(NamedTuple):
+    """Which nodes move, shared by every shape of a body (one compile): free (n,) bool per node of the
+    flesh numbering; keep (T,) bool tets with a free node; order (n,) solver order (free first);
+    repaired: soft vertices made kinematic because of a bad rest tet; creased: soft vertices made
+    kinematic because the skinning itself crushes a tet under them in one of the probe poses."""
+
+    free: np.ndarray
+    keep: np.ndarray
+    order: np.ndarray
+    repaired: int
+    creased: int
+
+
+class Shape(NamedTuple):
+    """Per-shape arrays for the scan (jnp): sys (pd.System); rest (n, 3) rest nodes in solver order;
+    weights (n, K) skinning weights of each node; skin (V,) solver index of each skin node; skin_free (V,)
+    1 where the skin vertex is simulated, 0 where it is kinematic."""
+
+    sys: pd.System
+    rest: jax.Array
+    weights: jax.Array
+    skin: jax.Array
+    skin_free: jax.Array
+
+
+def thickness_of(params: TissueParams, config: VolumeConfig) -> np.ndarray:
+    return np.maximum(np.asarray(params.thickness, np.float64), config.min_thickness)
+
+
+def flesh_of(body, beta, params: TissueParams, config: VolumeConfig, name: str) -> tets.Flesh:
+    rest = hostmath.shaped(body, beta)
+    return tets.build(rest, hostmath.vertex_normals(rest, body.faces), body.faces, thickness_of(params, config),
+                      config.layers, config.fold, name)
+
+
+def crushed(body, beta, flesh: tets.Flesh, keep, poses, limits=(0.3, 3.0)) -> np.ndarray:
+    """(T,) bool: kept tets whose volume ratio under pure skinning leaves `limits` in a probe pose.
+
+    LBS folds the skin in creases (armpit, groin, back of the knee); the inner surface follows it, and a
+    tet whose kinematic base is crushed cannot be held by its free nodes (the PD targets on the far side of
+    the base fling them: measured blow-ups on the default body in a running pose)."""
+    poses = np.asarray(poses, np.float64)
+    g, t = hostmath.joint_affines(body, beta, poses, np.zeros((len(poses), 3)))
+    w = np.asarray(body.weights, np.float64)[flesh.vertex]
+    kt = flesh.tets[keep]
+    bad = np.zeros(len(kt), bool)
+    for k in range(len(poses)):
+        x = np.einsum("nk,kij,nj->ni", w, g[k], flesh.nodes, optimize=True) + w @ t[k]
+        ratio = tets.signed_volumes(x, kt) / flesh.volume[keep]
+        bad |= (ratio < limits[0]) | (ratio > limits[1])
+    out = np.zeros(len(keep), bool)
+    out[np.flatnonzero(keep)[bad]] = True
+    return out
+
+
+def layout(flesh: tets.Flesh, soft, config: VolumeConfig, name: str, body=None, beta=None, poses=None) -> Layout:
+    """Free nodes (all but the inner layer, under soft vertices) and kept tets. Soft vertices under a tet
+    that is inverted or flat at rest become kinematic (at most `config.repair` of them, else InputError),
+    and so do those under a tet that the skinning crushes in one of the probe `poses` (P, K, 3)."""
+    soft = np.asarray(soft, bool).copy()
+    n_soft = max(int(soft.sum()), 1)
+    q = tets.quality(flesh)
+    repaired = creased = 0
+    for _ in range(8):
+        free = soft[flesh.vertex] & (flesh.layer < config.layers)
+        keep = free[flesh.tets].any(1)
+        bad = keep & ~(q > 0.02)
+        if bad.any():
+            hit = np.unique(flesh.vertex[flesh.tets[bad]])
+            repaired += int(soft[hit].sum())
+            soft[hit] = False
+            if repaired > config.repair * n_soft:
+                tets.check(flesh, keep, name)  # raises the one-line error naming the body and the fix
+            continue
+        if poses is None or not len(poses):
+            break
+        crush = crushed(body, beta, flesh, keep, poses)
+        if not crush.any():
+            break
+        hit = np.unique(flesh.vertex[flesh.tets[crush]])
+        creased += int(soft[hit].sum())
+        soft[hit] = False
+    order = np.concatenate([np.flatnonzero(free), np.flatnonzero(~free)]).astype(np.int32)
+    return Layout(free, keep, order, repaired, creased)
+
+
+def lame(flesh: tets.Flesh, params: TissueParams, lay: Layout, config: VolumeConfig):
+    """Per kept tet (mu, lambda), Pa: mu = rho (4 h f)^2 averaged over the tet's simulated skin vertices."""
+    mu_v = config.density * (4.0 * flesh.thickness * np.asarray(params.freq, np.float64)) ** 2
+    vs = flesh.vertex[flesh.tets[lay.keep]]  # (T, 4); a kept tet has at least one simulated vertex
+    free = lay.free[vs]  # vertex i's skin node is node i
+    mu = np.where(free, mu_v[vs], 0.0).sum(1) / free.sum(1)
+    nu = config.poisson
+    return mu, 2.0 * mu * nu / (1.0 - 2.0 * nu)
+
+
+def shape_arrays(body, beta, params: TissueParams, lay: Layout, regions: Regions, config: VolumeConfig,
+                 name: str) -> Shape:
+    """The solver arrays of one shape (the dense global matrix is inverted here, once per shape)."""
+    flesh = flesh_of(body, beta, params, config, name)
+    tets.check(flesh, lay.keep, name)
+    inv = np.empty_like(lay.order)
+    inv[lay.order] = np.arange(len(lay.order), dtype=np.int32)
+    kept = inv[flesh.tets[lay.keep]]
+    mu, lam = lame(flesh, params, lay, config)
+    group = np.asarray(regions.label)[flesh.vertex[flesh.tets[lay.keep, 0]]]
+    sys = pd.build_system(flesh.nodes[lay.order], kept, int(lay.free.sum()), mu, lam, config.density,
+                          config.params(), group, len(regions.names))
+    weights = np.asarray(body.weights, np.float32)[flesh.vertex[lay.order]]
+    f32 = lambda a: jnp.asarray(np.asarray(a, np.float32))  # noqa: E731
+    return Shape(sys, f32(flesh.nodes[lay.order]), f32(weights), jnp.asarray(inv[: body.num_vertices]),
+                 f32(lay.free[: body.num_vertices]))
+
+
+# ---------------------------------------------------------------------------------------------------
+# The compiled core: one frame of every sequence, (n, 3, N) layout
+
+
+class State(NamedTuple):
+    """Scan carry: x, v (n_f, 3, N) free nodes; xk (n_k, 3, N) kinematic nodes; xhat (n_f, 3, N) skinned
+    positions of the free nodes; G (K, 3, 3, N), t (K, 3, N) the last frame's joint transforms; frame ();
+    bad_frame (N,) first blow-up frame (-1 = fine); inverted (N,) tet-frames with det F <= 0; min_det (N,);
+    volume_change (G, N) max |V_region / V_rest - 1| over frames; peak (N,) max skin |x - x^|, m;
+    rot (T, 3, 3, N) the tets' rotations (the PD local step's warm start)."""
+
+    x: jax.Array
+    v: jax.Array
+    xk: jax.Array
+    xhat: jax.Array
+    G: jax.Array
+    t: jax.Array
+    frame: jax.Array
+    bad_frame: jax.Array
+    inverted: jax.Array
+    min_det: jax.Array
+    volume_change: jax.Array
+    peak: jax.Array
+    rot: jax.Array
+
+
+def _blend(weights, G, t):
+    """Per-node affine transforms (n, 3, 3, N), (n, 3, N) from joint ones, one matmul."""
+    k = G.shape[0]
+    gt = jnp.concatenate([G.reshape(k, -1), t.reshape(k, -1)], axis=1)
+    out = weights @ gt
+    n, m = weights.shape[0], G.shape[-1]
+    return out[:, : 9 * m].reshape(n, 3, 3, m), out[:, 9 * m:].reshape(n, 3, m)
+
+
+def _apply(a, p):
+    """a (n, 3, 3, N) times rest points p (n, 3) -> (n, 3, N)."""
+    return jnp.einsum("nijk,nj->nik", a, p)
+
+
+def _skinned(shape: Shape, G, t):
+    a, b = _blend(shape.weights, G, t)
+    return a, _apply(a, shape.rest) + b
+
+
+def _frame(cfg: VolumeConfig, shape: Shape, state: State, inputs):
+    G, t = inputs  # (K, 3, 3, N), (K, 3, N) of the new frame
+    par = cfg.params()
+    S, h = cfg.substeps, par.h
+    nf = state.x.shape[0]
+    g = jnp.asarray(GRAVITY, jnp.float32)
+
+    def substep(s, carry):
+        x, v, xk, xhat, _, rot = carry
+        alpha = (s + 1).astype(jnp.float32) / S
+        a, xh = _skinned(shape, (1.0 - alpha) * state.G + alpha * G, (1.0 - alpha) * state.t + alpha * t)
+        xk_new, xhat_new = xh[nf:], xh[:nf]
+        a_ext = jnp.zeros_like(x)
+        if cfg.gravity:
+            a_ext = g[None, :, None] - jnp.einsum("nijk,j->nik", a[:nf], g)
+        x, v, j, rot = pd.step(shape.sys, par, x, v, xk, xk_new, (xhat_new - xhat) / h, a_ext, rot)
+        return x, v, xk_new, xhat_new, j, rot
+
+    j0 = jnp.ones((shape.sys.tets.shape[0], state.x.shape[-1]), jnp.float32)
+    x, v, xk, xhat, j, rot = jax.lax.fori_loop(0, S, substep, (state.x, state.v, state.xk, state.xhat, j0, state.rot))
+    a, xh = _skinned(shape, G, t)
+    x_all = jnp.concatenate([x, xk])
+    skin = x_all[shape.skin]
+    u = skin - xh[shape.skin]
+    a_skin = a[shape.skin]
+    # Delta = A^-1 u = cof(A)^T u / det A (closed form); exactly 0 on kinematic skin.
+    delta = jnp.einsum("njik,njk->nik", pd.cofactor(a_skin), u) / pd.det3(a_skin)[:, None, :]
+    delta = delta * shape.skin_free[:, None, None]
+    sys = shape.sys
+    onehot = jax.nn.one_hot(sys.group, sys.group_volume.shape[0], dtype=jnp.float32).T  # (G, T)
+    vol_rest = jnp.maximum(sys.group_volume, 1e-30)[:, None]
+    tet_vol = jnp.einsum("gt,t,tk->gk", onehot, sys.volume, j)
+    change = jnp.where(sys.group_volume[:, None] > 0, jnp.abs(tet_vol / vol_rest - 1.0), 0.0)
+    speed2 = jnp.max(jnp.sum(v * v, axis=1), axis=0)  # (N,)
+    finite = jnp.isfinite(speed2) & jnp.all(jnp.isfinite(delta), axis=(0, 1))
+    bad = ~finite | (speed2 > cfg.max_speed ** 2)
+    first = bad & (state.bad_frame < 0)
+    new = State(x, v, xk, xhat, G, t, state.frame + 1, jnp.where(first, state.frame, state.bad_frame),
+                state.inverted + jnp.sum(j <= 0, axis=0, dtype=jnp.int32), jnp.minimum(state.min_det, jnp.min(j, 0)),
+                jnp.maximum(state.volume_change, change),
+                jnp.maximum(state.peak, jnp.sqrt(jnp.max(jnp.sum(u * u, axis=1), axis=0))), rot)
+    return new, (skin, delta)
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",), donate_argnames=("state",))
+def _run_chunk(cfg: VolumeConfig, shape: Shape, state: State, inputs):
+    return jax.lax.scan(lambda st, x: _frame(cfg, shape, st, x), state, inputs)
+
+
+@functools.partial(jax.jit, static_argnames=("cfg",))
+def _start(cfg: VolumeConfig, shape: Shape, G0, t0, G1, t1) -> State:
+    """Every node on its skinned position at frame 0, moving with the skinned velocity (frame 0 -> 1)."""
+    nf = shape.sys.mass.shape[0]
+    _, x0 = _skinned(shape, G0, t0)
+    _, x1 = _skinned(shape, G1, t1)
+    n = G0.shape[-1]
+    zi = jnp.zeros((n,), jnp.int32)
+    rot = pd.start_rotation(pd.deformation(x0[shape.sys.tets], shape.sys.grad))
+    return State(x0[:nf], (x1[:nf] - x0[:nf]) * cfg.fps, x0[nf:], x0[:nf], G0, t0, jnp.zeros((), jnp.int32),
+                 zi - 1, zi, jnp.ones((n,), jnp.float32), jnp.zeros((shape.sys.group_volume.shape[0], n), jnp.float32),
+                 jnp.zeros((n,), jnp.float32), rot)
+
+
+# ---------------------------------------------------------------------------------------------------
+# Driving the core
+
+
+class VolumeSimulator:
+    """Batches of sequences on one body; sequences of one shape share one prefactored global matrix.
+
+        sim = VolumeSimulator(body, VolumeConfig(), batch=8, poses=probe_poses)
+        for event in sim.stream(jobs): ...     # jsoft.sim.simulator Chunk / Done events, as the surface model
+
+    poses: probe poses (P, K, 3) (e.g. every 10th frame of the dataset's motions): soft vertices under a
+    tet that the skinning crushes in one of them are made kinematic (`crushed`), once for the body.
+    """
+
+    def __init__(self, body, config: VolumeConfig = VolumeConfig(), batch: int = 8, regions: Regions | None = None,
+                 poses=None):
+        if config.burn_in < 1:
+            raise InputError(None, f"burn_in = {config.burn_in}", "burn_in >= 1 (frame 0 is the start state)")
+        if has_pose_correctives(body):
+            raise InputError(None, f"body {body.info.get('name', 'body')} has pose correctives",
+                             "a body without them (the volume model does not move its rest nodes per pose yet)")
+        self.body = body
+        self.config = config
+        self.batch = int(batch)
+        self.name = str(body.info.get("name", "body"))
+        self.regions = paint(body) if regions is None else regions
+        self._stats = population_stats(body)
+        zero = np.zeros(body.num_betas)
+        mean = self.tissue(zero)
+        self.layout = layout(flesh_of(body, zero, mean, config, self.name), mean.soft, config, self.name, body, zero,
+                             poses)
+        self._shapes: dict[bytes, Shape] = {}
+
+    def tissue(self, beta) -> TissueParams:
+        return tissue(self.body, beta, self.regions, stats=self._stats)[0]
+
+    def shape(self, beta, params: TissueParams | None = None, name: str | None = None) -> Shape:
+        """The solver arrays of shape beta (cached per beta when params is None)."""
+        beta = np.asarray(beta, np.float64)
+        key = beta.tobytes()
+        if params is None and key in self._shapes:
+            return self._shapes[key]
+        out = shape_arrays(self.body, beta, self.tissue(beta) if params is None else params, self.layout,
+                           self.regions, self.config, name or self.name)
+        if params is None:
+            self._shapes[key] = out
+        return out
+
+    def stream(self, jobs: Sequence[Job]) -> Iterator[Chunk | Done]:
+        """Simulate `jobs`, batched per shape (and tissue parameters), longest first."""
+        groups: dict[tuple, list[int]] = {}
+        for i, job in enumerate(jobs):
+            key = (np.asarray(job.beta, np.float64).tobytes(), id(job.params) if job.params is not None else None)
+            groups.setdefault(key, []).append(i)
+        for ids in groups.values():
+            ids = sorted(ids, key=lambda i: -len(jobs[i].theta))
+            for s in range(0, len(ids), self.batch):
+                yield from self._run_batch([(i, jobs[i]) for i in ids[s:s + self.batch]])
+
+    def _run_batch(self, items):
+        cfg, c = self.config, self.config.chunk
+        job0 = items[0][1]
+        shape = self.shape(job0.beta, job0.params, job0.name)
+        motions = []
+        for _, job in items:
+            theta, trans = np.asarray(job.theta, np.float64), np.asarray(job.trans, np.float64)
+            if theta.ndim != 3 or theta.shape[1:] != (self.body.num_joints, 3) or trans.shape != (len(theta), 3) \
+                    or len(theta) < 2:
+                raise InputError(None, f"sequence {job.name}: motion of shape theta {theta.shape}, trans {trans.shape}",
+                                 f"theta (T >= 2, {self.body.num_joints}, 3) and trans (T, 3)")
+            motions.append(lead_in_affines(*hostmath.joint_affines(self.body, job.beta, theta, trans), cfg.burn_in))
+        n_real = len(items)
+        motions += [motions[0]] * (self.batch - n_real)  # padding copies: one compile
+        lengths = [len(m[0]) for m in motions[:n_real]]
+        t_pad = -(-(max(lengths) - 1) // c) * c + 1  # the start state is frame 0, the scan runs 1 .. t_pad - 1
+        pad = lambda a: np.concatenate([a, np.repeat(a[-1:], t_pad - len(a), 0)])  # noqa: E731
+        G = np.stack([pad(m[0]) for m in motions], -1).astype(np.float32)  # (T, K, 3, 3, N)
+        t = np.stack([pad(m[1]) for m in motions], -1).astype(np.float32)
+        state = _start(cfg, shape, jnp.asarray(G[0]), jnp.asarray(t[0]), jnp.asarray(G[1]), jnp.asarray(t[1]))
+        burn = cfg.burn_in
+        for k0 in range(1, t_pad, c):
+            state, (x, delta) = _run_chunk(cfg, shape, state, (jnp.asarray(G[k0:k0 + c]), jnp.asarray(t[k0:k0 + c])))
+            bad = np.asarray(state.bad_frame)[:n_real]
+            bad = np.where(bad + 1 < np.asarray(lengths), bad, -1)  # a blow-up in the frozen padding is not the sequence's
+            if (bad >= 0).any():
+                j = int(np.argmax(bad >= 0))
+                frame = int(bad[j]) + 1 - burn
+                raise NumericalError(f"volume simulation blew up in sequence {items[j][1].name} at frame {frame}: "
+                                     f"non-finite or |v| > {cfg.max_speed} m/s; raise substeps / iterations or "
+                                     "check the motion")
+            x, delta = np.asarray(x), np.asarray(delta)
+            for j, (job_id, _) in enumerate(items):
+                lo, hi = max(k0, burn), min(k0 + c, lengths[j])
+                if hi > lo:
+                    yield Chunk(job_id, lo - burn, np.ascontiguousarray(x[lo - k0:hi - k0, ..., j]),
+                                np.ascontiguousarray(delta[lo - k0:hi - k0, ..., j]))
+        vol = np.asarray(state.volume_change)
+        names = self.regions.names
+        for j, (job_id, _) in enumerate(items):
+            yield Done(job_id, {"frames": lengths[j] - burn, "substeps": cfg.substeps, "iterations": cfg.iterations,
+                                "inverted_tet_frames": int(np.asarray(state.inverted)[j]),
+                                "min_det": float(np.asarray(state.min_det)[j]),
+                                "peak_displacement_m": float(np.asarray(state.peak)[j]),
+                                "volume_change": {names[g]: float(vol[g, j]) for g in range(len(names))
+                                                  if float(np.asarray(shape.sys.group_volume)[g]) > 0}})
+
+    def simulate_one(self, job: Job):
+        """One sequence as whole arrays: (vertices (T, V, 3), offsets (T, V, 3), stats)."""
+        vs, ds, stats = [], [], {}
+        for ev in self.stream([job]):
+            if isinstance(ev, Chunk):
+                vs.append(ev.vertices)
+                ds.append(ev.offsets)
+            else:
+                stats = ev.stats
+        return np.concatenate(vs), np.concatenate(ds), stats

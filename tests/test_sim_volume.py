@@ -1,0 +1,161 @@
+"""Volumetric flesh model (jsoft.sim.volume): geometry checks and physics against independent truths."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jsoft.body import lbs
+from jsoft.body.toy import toy_body
+from jsoft.errors import InputError
+from jsoft.sim.core import GRAVITY
+from jsoft.sim.simulator import Job
+from jsoft.sim.volume import VolumeConfig, VolumeSimulator, pd, tets
+
+
+def grid(n: int = 3, size: float = 0.1):
+    """A flat (n+1)^2 square grid in the x-z plane at y = 0, faces counter-clockwise seen from +y."""
+    xs = np.linspace(0, size, n + 1)
+    v = np.array([[x, 0.0, z] for z in xs for x in xs])
+    f = []
+    for i in range(n):
+        for j in range(n):
+            a, b, c, d = i * (n + 1) + j, i * (n + 1) + j + 1, (i + 1) * (n + 1) + j, (i + 1) * (n + 1) + j + 1
+            f += [[a, c, b], [b, c, d]]
+    return v, np.array(f, np.int32)
+
+
+def block(layers: int = 3, n: int = 3, size: float = 0.1):
+    """Nodes (n, 3) and positive tets of a size x size x size block built by the prism rule (layer 0 on top)."""
+    v, f = grid(n, size)
+    nodes = np.concatenate([v - np.array([0.0, size * l / layers, 0.0]) for l in range(layers + 1)])
+    t = tets.prism_tets(f, len(v), layers)
+    vol = tets.signed_volumes(nodes, t)
+    t[vol < 0] = t[vol < 0][:, [1, 0, 2, 3]]
+    return nodes, t, len(v)
+
+
+def system(nodes, t, num_free, nu=0.45, mu=300.0, h=1 / 120, **kw):
+    lam = 2 * mu * nu / (1 - 2 * nu)
+    par = pd.Params(h=h, **kw)
+    return pd.build_system(nodes, t, num_free, np.full(len(t), mu), np.full(len(t), lam), 1000.0, par), par
+
+
+step = jax.jit(pd.step, static_argnums=1)
+
+
+def run(sys, par, x, xk, steps, a_ext=None, v=None):
+    x = jnp.asarray(x[..., None], jnp.float32)
+    xk = jnp.asarray(xk[..., None], jnp.float32)
+    v = jnp.zeros_like(x) if v is None else jnp.asarray(v[..., None], jnp.float32)
+    a = jnp.zeros_like(x) if a_ext is None else jnp.broadcast_to(jnp.asarray(a_ext, jnp.float32)[None, :, None], x.shape)
+    r = pd.start_rotation(pd.deformation(jnp.concatenate([x, xk])[sys.tets], sys.grad))
+    for _ in range(steps):
+        x, v, j, r = step(sys, par, x, v, xk, xk, jnp.zeros_like(x), a, r)
+    return np.asarray(x[..., 0]), np.asarray(v[..., 0]), np.asarray(j[:, 0])
+
+
+def test_prism_split_is_conforming_and_positive():
+    nodes, t, _ = block()
+    assert (tets.signed_volumes(nodes, t) > 0).all()
+    np.testing.assert_allclose(tets.signed_volumes(nodes, t).sum(), 0.1 ** 3, rtol=1e-9)
+    faces = np.sort(np.concatenate([t[:, [0, 1, 2]], t[:, [0, 1, 3]], t[:, [0, 2, 3]], t[:, [1, 2, 3]]]), axis=1)
+    _, counts = np.unique(faces, axis=0, return_counts=True)
+    assert counts.max() == 2  # every inner triangle shared by exactly two tets: no T-junctions
+
+
+def test_toy_flesh_is_valid_and_bad_input_is_one_line():
+    body = toy_body()
+    sim = VolumeSimulator(body, VolumeConfig(), batch=1)
+    assert sim.layout.keep.any() and sim.layout.repaired == 0
+    v = np.asarray(body.template, np.float64)
+    from jsoft.body.hostmath import vertex_normals
+    n = vertex_normals(v, body.faces)
+    with pytest.raises(InputError, match="not a closed"):
+        tets.build(v, n, body.faces[1:], np.full(len(v), 0.01), name="toy")
+    flesh = tets.build(v, n, body.faces, np.full(len(v), 0.3), fold=50.0, name="toy")  # deeper than the body
+    with pytest.raises(InputError, match="body toy: .*inverted or degenerate.*thinner tissue") as err:
+        tets.check(flesh, name="toy")
+    assert "\n" not in str(err.value)
+
+
+def test_free_body_falls_at_g_undeformed():
+    nodes, t, _ = block()
+    sys, par = system(nodes, t, len(nodes))  # every node free: no skeleton holds it
+    x, v, j = run(sys, par, nodes, np.zeros((0, 3)), 12, a_ext=GRAVITY)
+    n = 12  # implicit Euler: v_n = n h g, x_n = x_0 + h^2 g n (n + 1) / 2
+    np.testing.assert_allclose(v.mean(0), n * par.h * GRAVITY, atol=1e-4)
+    np.testing.assert_allclose((x - nodes).mean(0), par.h ** 2 * GRAVITY * n * (n + 1) / 2, atol=1e-5)
+    assert np.abs((x - nodes) - (x - nodes).mean(0)).max() < 1e-5  # no internal deformation
+    np.testing.assert_allclose(j, 1.0, atol=1e-4)
+
+
+def test_stretched_tet_returns_to_rest():
+    nodes, t, _ = block(layers=1, n=1)
+    sys, par = system(nodes, t, len(nodes), h=1 / 60, alpha=2.0)
+    stretched = nodes * np.array([1.3, 0.8, 1.0])
+    x, v, j = run(sys, par, stretched, np.zeros((0, 3)), 400)
+    f = np.asarray(pd.deformation(jnp.asarray(x[t][..., None], jnp.float32), sys.grad))[..., 0]
+    c = np.einsum("tji,tjk->tik", f, f)  # F^T F = I at rest, whatever rigid motion remains
+    assert np.abs(c - np.eye(3)).max() < 2e-3
+    assert np.abs(v).max() < 1e-3
+
+
+def test_squash_keeps_volume_at_poisson_049():
+    """Top face pressed down 10 % with the bottom fixed: near-incompressible flesh bulges sideways."""
+    nodes, t, nv = block(layers=3, n=3)
+    top, bottom = np.arange(nv), np.arange(3 * nv, 4 * nv)
+    free = np.setdiff1d(np.arange(len(nodes)), np.concatenate([top, bottom]))
+    order = np.concatenate([free, top, bottom])
+    inv = np.empty_like(order)
+    inv[order] = np.arange(len(order))
+    change = {}
+    for nu in (0.0, 0.49):
+        sys, par = system(nodes[order], inv[t], len(free), nu=nu, alpha=20.0, iterations=20)
+        xk = nodes[order][len(free):].copy()
+        xk[: nv, 1] -= 0.01
+        x, _, j = run(sys, par, nodes[order][: len(free)], xk, 120)
+        change[nu] = abs(float(np.sum(np.asarray(sys.volume) * j) / np.sum(np.asarray(sys.volume)) - 1.0))
+    assert change[0.49] < 0.02
+    assert change[0.49] < 0.3 * change[0.0]
+
+
+def gentle_motion(body, frames=90, fps=60.0):
+    t = np.arange(frames) / fps
+    theta = np.zeros((frames, body.num_joints, 3), np.float32)
+    theta[:, 1, 2] = 0.25 * np.sin(2 * np.pi * 1.5 * t)  # spine sway
+    trans = np.zeros((frames, 3), np.float32)
+    trans[:, 1] = 0.03 * np.abs(np.sin(2 * np.pi * 1.5 * t))  # bounce
+    return theta, trans
+
+
+@pytest.fixture(scope="module")
+def toy_sim():
+    body = toy_body()
+    return body, VolumeSimulator(body, VolumeConfig(chunk=30, burn_in=10), batch=2)
+
+
+def test_still_body_stays_still_and_translation_is_invariant(toy_sim):
+    body, sim = toy_sim
+    beta = np.zeros(body.num_betas, np.float32)
+    theta = np.zeros((60, body.num_joints, 3), np.float32)
+    still = np.zeros((60, 3), np.float32)
+    moving = np.outer(np.arange(60) / 60.0, [1.2, 0.0, -0.7]).astype(np.float32)  # 1.4 m/s
+    events = list(sim.stream([Job("still", beta, theta, still), Job("glide", beta, theta, moving)]))
+    out = {ev.job: ev.offsets for ev in events if hasattr(ev, "offsets")}
+    stats = {ev.job: ev.stats for ev in events if hasattr(ev, "stats")}
+    assert np.abs(out[0]).max() < 1e-4  # gravity sag is in the rest state: nothing moves
+    assert np.abs(out[1]).max() < 5e-5  # Galilean invariance
+    assert stats[0]["inverted_tet_frames"] == 0 == stats[1]["inverted_tet_frames"]
+
+
+def test_offsets_round_trip_through_lbs(toy_sim):
+    body, sim = toy_sim
+    beta = np.zeros(body.num_betas, np.float32)
+    theta, trans = gentle_motion(body)
+    x, delta, stats = sim.simulate_one(Job("sway", beta, theta, trans))
+    assert x.shape == delta.shape == (len(theta), body.num_vertices, 3)
+    assert np.isfinite(delta).all() and stats["inverted_tet_frames"] == 0
+    assert np.abs(delta).max() > 1e-4  # the flesh moves
+    free = np.asarray(sim.shape(beta).skin_free) > 0
+    assert (delta[:, ~free] == 0).all()  # kinematic skin: Delta exactly 0
+    np.testing.assert_allclose(np.asarray(lbs.skin(body, beta, theta, trans, delta)), x, atol=1e-4)
