@@ -243,3 +243,39 @@ def write_npz_with_objects(path, arrays: dict, objects: dict) -> None:
         for key, value in {**arrays, **{k: np.array(o, dtype=object) for k, o in objects.items()}}.items():
             with z.open(key + ".npy", "w") as f:
                 np.lib.format.write_array(f, np.asanyarray(value), allow_pickle=True)
+
+
+def amass_smplh_arrays(t: int = 12, seed: int = 0, gender=b"female", rate=np.int64(60)) -> dict:
+    """An SMPL+H G `*_poses.npz` as AMASS ships it: poses (T, 156), trans (Z up), 16 betas, 8 dmpls,
+    gender (bytes in dmpl_sample / DFaust_67), mocap_framerate (int 60 in DFaust_67) and the markers."""
+    rng = np.random.default_rng(seed)
+    poses = rng.normal(scale=0.2, size=(t, 156))
+    poses[:, 0] += np.pi / 2  # standing: SMPL's Y up turned into AMASS's Z up
+    trans = np.stack([np.linspace(0, 1, t), np.zeros(t), 0.95 + 0.01 * rng.normal(size=t)], 1)
+    return {"poses": poses, "trans": trans, "betas": rng.normal(size=16), "dmpls": rng.normal(scale=0.1, size=(t, 8)),
+            "gender": np.array(gender), "mocap_framerate": np.array(rate),
+            "marker_data": rng.normal(size=(t, 67, 3)), "marker_labels": np.array([f"m{i}" for i in range(67)])}
+
+
+def write_stageii(folder, name: str = "walk", t: int = 12, seed: int = 0, gender: str = "female"):
+    """A moshpp SMPL-X G sequence `<name>_stageii.npz` beside its subject's `<gender>_stagei.npz`.
+
+    The sequence holds the flat `poses` (T, 165) AND the split keys moshpp writes (root_orient, pose_body,
+    pose_hand, pose_jaw, pose_eye), `surface_model_type`, `mocap_frame_rate`, 16 betas, and
+    `markers_latent_vids`, a dict (an object array in the archive). Returns the sequence's arrays."""
+    rng = np.random.default_rng(seed)
+    poses = rng.normal(scale=0.2, size=(t, 165))
+    poses[:, 0] += np.pi / 2
+    trans = np.stack([np.linspace(0, 1, t), np.zeros(t), 0.95 * np.ones(t)], 1)
+    seq = {"poses": poses, "trans": trans, "betas": rng.normal(size=16), "num_betas": np.array(16),
+           "root_orient": poses[:, :3], "pose_body": poses[:, 3:66], "pose_jaw": poses[:, 66:69],
+           "pose_eye": poses[:, 69:75], "pose_hand": poses[:, 75:165], "gender": np.array(gender),
+           "surface_model_type": np.array("smplx"), "mocap_frame_rate": np.array(120.0),
+           "mocap_time_length": np.array(t / 120.0), "markers_latent": rng.normal(size=(53, 3)),
+           "latent_labels": np.array([f"m{i}" for i in range(53)])}
+    objects = {"markers_latent_vids": {f"m{i}": i * 7 for i in range(53)}}
+    write_npz_with_objects(f"{folder}/{name}_stageii.npz", seq, objects)
+    write_npz_with_objects(f"{folder}/{gender}_stagei.npz",
+                           {"betas": seq["betas"], "gender": np.array(gender), "surface_model_type": np.array("smplx"),
+                            "markers_latent": seq["markers_latent"]}, objects)
+    return seq

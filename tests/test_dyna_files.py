@@ -6,6 +6,8 @@ import pytest
 
 from jsoft.data import names
 from jsoft.data.dyna import (
+    DFAUST_SEQUENCES,
+    DFAUST_SUBJECTS,
     DYNA_FEMALE,
     DYNA_MALE,
     DYNA_SEQUENCES,
@@ -18,13 +20,13 @@ from jsoft.errors import InputError
 V, F = 30, 40
 
 
-def release_like(path, subjects, skip=(), frames=5, seed=0, dtype=np.float32):
+def release_like(path, subjects, skip=(), frames=5, seed=0, dtype=np.float32, sequences=DYNA_SEQUENCES[:3]):
     """A file as the official scripts read it: '<sid>_<seq>' datasets (V, 3, T) and 'faces' (F, 3), 0-based."""
     rng = np.random.default_rng(seed)
     data = {}
     with h5py.File(path, "w") as f:
         for sid in subjects:
-            for seq in DYNA_SEQUENCES[:3]:
+            for seq in sequences:
                 if (sid, seq) in skip:
                     continue
                 v = rng.normal(size=(V, 3, frames)).astype(dtype)
@@ -111,9 +113,29 @@ def test_damaged_and_mismatched_files_give_one_line_errors(tmp_path):
         DynaFile(tmp_path / "dyna_female.h5")
     empty = tmp_path / "empty"
     empty.mkdir()
-    with pytest.raises(InputError, match="holds no Dyna-layout file"):
+    with pytest.raises(InputError, match="holds no Dyna-layout file.*registrations_f.hdf5"):
         DynaFile(empty)
     with h5py.File(tmp_path / "dyna_faces.h5", "w") as f:
         f["faces"] = np.zeros((4, 2), np.int32)
     with pytest.raises(InputError, match="'faces' is not an \\(F, 3\\) dataset"):
         DynaFile(tmp_path / "dyna_faces.h5")
+
+
+def test_dfaust_registrations_by_path_and_in_a_folder(tmp_path):
+    """DFAUST ships registrations_f.hdf5 / registrations_m.hdf5 in Dyna's layout, with two more motions."""
+    folder = tmp_path / "dfaust"
+    folder.mkdir()
+    seqs = ("chicken_wings", "personal_move", "running_on_spot_bugfix")
+    assert set(seqs) <= set(DFAUST_SEQUENCES) and DFAUST_SUBJECTS[0] == "50002" and DFAUST_SUBJECTS[-1] == "50027"
+    release_like(folder / "registrations_f.hdf5", DYNA_FEMALE[:2], sequences=seqs, skip={("50022", "chicken_wings")})
+    release_like(folder / "registrations_m.hdf5", DYNA_MALE[:1], sequences=seqs)
+    with h5py.File(folder / "registrations_f.hdf5", "r") as f, h5py.File(folder / "registrations_m.hdf5", "a") as m:
+        m["faces"][...] = f["faces"][()]  # one topology in both files, as in the release
+    assert [p.name for p in find_dyna_files(folder)] == ["registrations_f.hdf5", "registrations_m.hdf5"]
+    with DynaFile(folder) as d:
+        assert d.subjects == ["50002", "50004", "50020"]
+        assert d.sequences_of("50004") == ["50004_chicken_wings", "50004_personal_move", "50004_running_on_spot_bugfix"]
+        assert d.read("50002_personal_move").shape == (5, V, 3)
+    with DynaFile(folder / "registrations_m.hdf5") as d:
+        assert d.names == ["50002_chicken_wings", "50002_personal_move", "50002_running_on_spot_bugfix"]
+    assert names.split("50004_running_on_spot_bugfix") == ("50004", "running_on_spot_bugfix")

@@ -37,8 +37,8 @@ from jsoft import checkpoint
 from jsoft.body.io import validate
 from jsoft.body.toy import toy_body
 from jsoft.errors import InputError
-from jsoft.motion import load_amass, load_bvh
-from smpl_files import smpl_dict, smpl_pkl_bytes
+from jsoft.motion import FAMILY_JOINTS, load_amass, load_bvh
+from smpl_files import smpl_dict, smpl_pkl_bytes, write_stageii
 from test_motion_bvh import SMALL as BVH_TEXT
 
 EXAMPLES = int(os.environ.get("JSOFT_FUZZ_EXAMPLES", "60"))  # raise it for a longer hunt
@@ -124,6 +124,12 @@ def checkpoint_bytes() -> bytes:
     return checkpoint.dumps(params, {"step": 7, "config": {"lr": 1e-3, "sizes": [1, 2]}})
 
 
+def _stageii_bytes(tmp) -> bytes:
+    """A moshpp `*_stageii.npz` (with its object key markers_latent_vids), as bytes."""
+    write_stageii(tmp, "fuzz", t=6)
+    return (tmp / "fuzz_stageii.npz").read_bytes()
+
+
 class ValidFiles(dict):
     """The valid files' bytes by reader name (plus "tmp"); a short repr keeps failure reports readable."""
 
@@ -142,6 +148,7 @@ def files(tmp_path_factory):
         "bvh": BVH_TEXT.encode(),
         "bvh_gz": gzip.compress(BVH_TEXT.encode()),
         "amass": npz_bytes(amass_dict()),
+        "amass_x": _stageii_bytes(tmp),
         "ckpt": checkpoint_bytes(),
         "yaml": CONFIG_TEXT.encode(),
     }
@@ -181,9 +188,10 @@ def check_bvh(m) -> None:
 
 def check_amass(m) -> None:
     t = m.theta.shape[0]
-    assert t >= 1 and m.theta.shape == (t, 24, 3) and m.trans.shape == (t, 3) and m.betas.ndim == 1
-    assert np.isfinite(m.fps) and m.fps > 0
-    finite(m.theta, m.trans, m.betas)
+    assert t >= 1 and m.theta.shape == (t, len(m.joint_names), 3) and m.trans.shape == (t, 3) and m.betas.ndim == 1
+    assert m.family in FAMILY_JOINTS and np.isfinite(m.fps) and m.fps > 0
+    assert m.dmpls is None or m.dmpls.shape[0] == t
+    finite(m.theta, m.trans, m.betas, m.pelvis, *([] if m.dmpls is None else [m.dmpls]))
 
 
 def check_config(cfg, defaults=None, where="") -> None:
@@ -221,6 +229,7 @@ READERS = {
     "bvh": (load_bvh, check_bvh, ".bvh"),
     "bvh_gz": (load_bvh, check_bvh, ".bvh.gz"),
     "amass": (lambda p: load_amass(p, pelvis=(0.0, 0.0, 0.0)), check_amass, ".npz"),
+    "amass_x": (lambda p: load_amass(p, pelvis=(0.0, 0.0, 0.0)), check_amass, ".npz"),  # moshpp SMPL-X stageii
     "ckpt": (checkpoint.load, None, ".msgpack"),  # checked against the original, see below
     "yaml": (load_config, check_config, ".yaml"),
 }
@@ -356,10 +365,11 @@ def test_smpl_pickle_with_wrong_content(files, data):
     read_or_error(jb.load, write(files["tmp"], smpl_pkl_bytes(changed), ".pkl"), check_body)
 
 
-@pytest.mark.parametrize("name", ["smpl_npz", "body_npz", "amass"])
+@pytest.mark.parametrize("name", ["smpl_npz", "body_npz", "amass", "amass_x"])
 def test_npz_with_wrong_content(files, name):
     reader, check, suffix = READERS[name]
-    valid = {"smpl_npz": smpl_npz_dict, "body_npz": jsoft_body_dict, "amass": amass_dict}[name]()
+    stageii = lambda: write_stageii(files["tmp"], "valid", t=6)  # noqa: E731 - the split-key SMPL-X layout
+    valid = {"smpl_npz": smpl_npz_dict, "body_npz": jsoft_body_dict, "amass": amass_dict, "amass_x": stageii}[name]()
 
     @FUZZ
     @given(data=st.data())

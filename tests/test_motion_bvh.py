@@ -214,3 +214,68 @@ def test_clips_folder_defaults_to_the_shipped_clips_and_is_overridden(tmp_path, 
         motion.clips_folder()
     with pytest.raises(InputError, match="no such motion file"):
         motion.find_clip(tmp_path / "nothing.bvh")
+
+
+# A CMU skeleton (CMU ASF units: the hips stand ~17 units high, the figure ~30 units tall) under the
+# joint names of the Daz-friendly conversion: no MotionBuilder names, so only its size tells the units.
+_DAZ_CMU = [  # (name, parent, offset)
+    ("hip", None, (0, 0, 0)), ("abdomen", "hip", (0, 2.5, 0)), ("chest", "abdomen", (0, 2.5, 0)),
+    ("neck", "chest", (0, 3.5, 0)), ("head", "neck", (0, 1.8, 0)),
+    ("lCollar", "chest", (1.0, 3.0, 0)), ("lShldr", "lCollar", (2.5, 0, 0)), ("lForeArm", "lShldr", (5.0, 0, 0)),
+    ("lHand", "lForeArm", (4.5, 0, 0)), ("rCollar", "chest", (-1.0, 3.0, 0)), ("rShldr", "rCollar", (-2.5, 0, 0)),
+    ("rForeArm", "rShldr", (-5.0, 0, 0)), ("rHand", "rForeArm", (-4.5, 0, 0)),
+    ("lThigh", "hip", (1.6, -1.0, 0)), ("lShin", "lThigh", (0, -7.5, 0)), ("lFoot", "lShin", (0, -7.3, 0)),
+    ("rThigh", "hip", (-1.6, -1.0, 0)), ("rShin", "rThigh", (0, -7.5, 0)), ("rFoot", "rShin", (0, -7.3, 0)),
+]
+
+
+def human_bvh(scale=1.0, names=None):
+    """The skeleton above as BVH text, lengths times `scale`, two frames with the hips 17 units high."""
+    names = names or {}
+    kids = {}
+    for n, p, _ in _DAZ_CMU:
+        kids.setdefault(p, []).append(n)
+    info = {n: o for n, _, o in _DAZ_CMU}
+    lines, count = ["HIERARCHY"], [0]
+
+    def block(n, depth):
+        pad = "  " * depth
+        lines.append(f"{pad}{'ROOT' if depth == 0 else 'JOINT'} {names.get(n, n)}")
+        lines.append(pad + "{")
+        lines.append(pad + "  OFFSET " + " ".join(f"{scale * v:g}" for v in info[n]))
+        lines.append(pad + ("  CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation" if depth == 0
+                            else "  CHANNELS 3 Zrotation Xrotation Yrotation"))
+        count[0] += 6 if depth == 0 else 3
+        for k in kids.get(n, []):
+            block(k, depth + 1)
+        if n not in kids:
+            lines.extend([pad + "  End Site", pad + "  {", pad + f"    OFFSET 0 {scale * 1.5:g} 0", pad + "  }"])
+        lines.append(pad + "}")
+
+    block("hip", 0)
+    frame = [0.0, 17.0 * scale, 0.0] + [0.0] * (count[0] - 3)
+    lines += ["MOTION", "Frames: 2", "Frame Time: 0.0083333"] + [" ".join(f"{v:g}" for v in frame)] * 2
+    return "\n".join(lines) + "\n"
+
+
+@pytest.mark.parametrize("scale, unit", [(1.0, "CMU ASF units"), (CMU_UNIT / 0.0254, "inches"),
+                                         (CMU_UNIT * 100, "centimetres"), (CMU_UNIT, "metres"),
+                                         (CMU_UNIT * 1000, "millimetres")])
+def test_units_of_a_human_rig_from_its_size(tmp_path, capsys, scale, unit):
+    """A Daz / 3dsMax-named CMU file is in CMU units (not metres: its hips would stand 17 m high)."""
+    m = load_bvh(_write(tmp_path, human_bvh(scale), "daz.bvh"))
+    assert unit in m.meta["units"], m.meta["units"]
+    assert m.root_positions[0, 1] == pytest.approx(17.0 * CMU_UNIT, rel=2e-3)  # 0.96 m, whatever the unit
+    assert capsys.readouterr().err == ""
+
+
+def test_biped_names_and_unknown_units_warn_on_stderr(tmp_path, capsys):
+    biped = {"hip": "Bip01 Pelvis", "abdomen": "Bip01 Spine", "lThigh": "Bip01 L Thigh", "lShin": "Bip01 L Calf"}
+    m = load_bvh(_write(tmp_path, human_bvh(1.0, biped), "biped.bvh"))
+    assert m.unit_scale == CMU_UNIT and "Bip01 L Thigh" in m.joint_names
+    m = load_bvh(_write(tmp_path, human_bvh(0.2), "tiny.bvh"))  # 6 units tall: no unit fits
+    assert m.unit_scale == 1.0 and "unknown units" in m.meta["units"]
+    err = capsys.readouterr().err
+    assert "warning" in err and "tiny.bvh" in err and "unit_scale" in err and err.count("\n") == 1
+    load_bvh(_write(tmp_path, human_bvh(0.2), "tiny.bvh"), unit_scale=0.25)  # the caller says: no warning
+    assert capsys.readouterr().err == ""

@@ -1,4 +1,5 @@
 """Retargeting the shipped CMU clips (jsoft/motion/clips) onto the default body (skips without the body asset)."""
+import dataclasses
 import json
 from pathlib import Path
 
@@ -137,23 +138,101 @@ def test_joint_name_aliases_and_shapes(clips, body, retargeted):
         retarget(m, body.replace(joint_names=tuple(f"j{i}" for i in range(body.num_joints))))
 
 
-def test_smpl_poses_on_an_smpl_rig_are_passed_through():
-    k = 24
-    tiny = Body(template=np.zeros((1, 3), np.float32), faces=np.zeros((0, 3), np.int32),
-                shapedirs=np.zeros((1, 3, 1), np.float32), posedirs=np.zeros((1, 3, 0), np.float32),
-                j_template=np.zeros((k, 3), np.float32), j_shapedirs=np.zeros((k, 3, 1), np.float32),
-                weights=np.ones((1, k), np.float32) / k, parents=(-1,) + (0,) * (k - 1),
-                joint_names=tuple(f"j{i}" for i in range(k)), meta=make_meta({"name": "tiny"}))
-    rng = np.random.default_rng(0)
-    seq = SMPLMotion(name="s", path="s.npz", theta=rng.normal(size=(6, 24, 3)).astype(np.float32),
-                     trans=rng.normal(size=(6, 3)).astype(np.float32), betas=np.zeros(10, np.float32),
-                     gender="neutral", fps=59.94, meta={"source": "s.npz"})
-    theta, trans, fps = retarget(seq, tiny)
+def smpl_like_body(family: str) -> Body:
+    """A small body of an SMPL family with SMPL's average rest joints (4 vertices per joint, each skinned
+    to its joint; feet vertices reach 8 cm below the ankles), named like smplx names the family."""
+    from jsoft.motion.amass import FAMILY_JOINTS, family_parents
+    from jsoft.motion.retarget import SMPL_REST_APPROX
+
+    parents = family_parents(family)
+    joints = np.zeros((len(parents), 3))
+    joints[:22] = SMPL_REST_APPROX
+    for j in range(22, len(parents)):  # hand, jaw, eye and finger joints: short steps from the parent
+        joints[j] = joints[parents[j]] + (np.sign(joints[parents[j], 0]) * 0.03, 0.0, 0.01)
+    k = len(parents)
+    template = np.repeat(joints, 4, axis=0) + np.tile([[0.0, -0.02, 0], [0.02, 0, 0], [0, 0, 0.02], [0, -0.08, 0.05]], (k, 1))
+    weights = np.repeat(np.eye(k), 4, axis=0)
+    return Body(template=template.astype(np.float32), faces=np.arange(3 * k, dtype=np.int32).reshape(-1, 3) % (4 * k),
+                shapedirs=np.zeros((4 * k, 3, 2), np.float32), posedirs=np.zeros((4 * k, 3, 0), np.float32),
+                j_template=joints.astype(np.float32), j_shapedirs=np.zeros((k, 3, 2), np.float32),
+                weights=weights.astype(np.float32), parents=parents, joint_names=FAMILY_JOINTS[family],
+                meta=make_meta({"name": f"{family}-like", "model": family}))
+
+
+def _sequence(family="smplh", t=6, seed=0):
+    rng = np.random.default_rng(seed)
+    k = {"smpl": 24, "smplh": 52, "smplx": 55}[family]
+    return SMPLMotion(name="s", path="s.npz", theta=rng.normal(scale=0.3, size=(t, k, 3)).astype(np.float32),
+                      trans=rng.normal(size=(t, 3)).astype(np.float32), betas=np.zeros(16, np.float32),
+                      gender="neutral", fps=59.94, meta={"source": "s.npz"}, family=family,
+                      pelvis=np.array([0.0, -0.24, 0.028], np.float32))
+
+
+def test_smpl_family_poses_on_smpl_family_bodies():
+    seq = _sequence("smplh")
+    theta, trans, fps = retarget(seq, smpl_like_body("smplh"))  # same family: passed through
     np.testing.assert_array_equal(theta, seq.theta)
     np.testing.assert_array_equal(trans, seq.trans)
     assert fps == 59.94
-    with pytest.raises(InputError, match="24-joint"):
-        retarget(seq, tiny.replace(parents=(-1, 0), joint_names=("a", "b"), j_template=np.zeros((2, 3), np.float32)))
+    r = retarget(seq, smpl_like_body("smpl"))  # another family: an explicit conversion by joint name
+    assert r.theta.shape == (6, 24, 3) and "SMPL+H -> SMPL by joint name" in r.meta["retarget"]
+    np.testing.assert_array_equal(r.theta[:, :22], seq.theta[:, :22])
+    # The posed pelvis stays where the sequence has it: pelvis + trans = J0' + trans'.
+    j0 = np.asarray(jb.joints(smpl_like_body("smpl"), np.zeros(2, np.float32)))[0]
+    np.testing.assert_allclose(r.trans + j0, seq.trans + seq.pelvis, atol=1e-5)
+    rx = retarget(_sequence("smplx"), smpl_like_body("smplh"))
+    assert "betas are not used" in rx.meta["retarget"] and rx.theta.shape == (6, 52, 3)
+
+
+def test_amass_poses_drive_the_cmu_rig_body(body):
+    """A walk-like SMPL+H sequence (Y up after load_amass) on the default body: upright, facing where
+    the sequence faces, its rest pose giving the body's aligned T-pose, feet on the floor."""
+    t = 40
+    theta = np.zeros((t, 52, 3), np.float32)
+    phase = np.linspace(0, 4 * np.pi, t)
+    theta[:, 1, 0], theta[:, 2, 0] = 0.4 * np.sin(phase), -0.4 * np.sin(phase)  # hips swing about x
+    theta[:, 4, 0], theta[:, 5, 0] = 0.3 * (1 + np.cos(phase)), 0.3 * (1 - np.cos(phase))  # knees bend
+    trans = np.stack([np.zeros(t), np.full(t, 0.7), np.linspace(0, 1.5, t)], 1).astype(np.float32)
+    seq = SMPLMotion(name="walk", path="walk.npz", theta=theta, trans=trans, betas=np.zeros(16, np.float32),
+                     gender="female", fps=30.0, meta={"source": "walk.npz"}, family="smplh")
+    r = retarget(seq, body)
+    assert r.theta.shape == (t, body.num_joints, 3) and r.fps == 30.0 and r.joint_names == body.joint_names
+    assert set(r.meta["aligned_joints"]) >= {"LeftUpLeg", "LeftLeg", "LeftArm", "LeftForeArm"}
+    rest = np.asarray(jb.joints(body, np.zeros(body.num_betas, np.float32)), np.float64)
+    g, p = hostmath.forward_kinematics(body.parents, aa_to_matrix(r.theta).astype(np.float64), rest)
+    hips, head = body.joint_index("Hips"), body.joint_index("Head")
+    assert np.all(p[:, head, 1] - p[:, hips, 1] > 0.45)
+    np.testing.assert_allclose(g[:, hips] @ np.array([0.0, 0.0, 1.0]), np.tile([0.0, 0.0, 1.0], (t, 1)), atol=1e-5)
+    # Thighs follow the hip swing: a turn of the left hip by +x about X swings the knee back (-z), as on SMPL.
+    knee, hip = body.joint_index("LeftLeg"), body.joint_index("LeftUpLeg")
+    swing = p[:, knee, 2] - p[:, hip, 2]
+    assert np.corrcoef(swing, -np.sin(phase))[0, 1] > 0.9
+    # The SMPL rest pose's arm bones (SMPL_REST_APPROX: shoulder -> elbow) are where the body's point.
+    from jsoft.motion.retarget import SMPL_REST_APPROX
+
+    still = retarget(dataclasses.replace(seq, theta=np.zeros_like(theta)), body, floor="none")
+    _, p0 = hostmath.forward_kinematics(body.parents, aa_to_matrix(still.theta[:1]).astype(np.float64), rest)
+    d_body = p0[0, body.joint_index("LeftForeArm")] - p0[0, body.joint_index("LeftArm")]
+    d_smpl = SMPL_REST_APPROX[18] - SMPL_REST_APPROX[16]
+    assert np.dot(d_body, d_smpl) / np.linalg.norm(d_body) / np.linalg.norm(d_smpl) > 0.9999
+    low = sole_heights(body, np.zeros(body.num_betas, np.float32), aa_to_matrix(r.theta), r.trans)
+    assert abs(np.percentile(low, 5)) < 0.01
+    # Travel: 1.5 m forward, scaled by leg length.
+    assert r.trans[-1, 2] - r.trans[0, 2] == pytest.approx(1.5 * r.meta["scale"], rel=1e-4)
+
+
+def test_cmu_bvh_onto_an_smpl_body(clips):
+    smplh = smpl_like_body("smplh")
+    r = retarget(clips["09_10"], smplh)
+    assert r.theta.shape[1:] == (52, 3) and np.all(np.isfinite(r.theta))
+    assert "left_hip" in r.meta["aligned_joints"] and "left_elbow" in r.meta["aligned_joints"]
+    rest = np.asarray(jb.joints(smplh, np.zeros(2, np.float32)), np.float64)
+    g, p = hostmath.forward_kinematics(smplh.parents, aa_to_matrix(r.theta).astype(np.float64), rest)
+    assert np.all(p[:, 15, 1] - p[:, 0, 1] > 0.45)  # head above the pelvis: upright
+    speed = _horizontal_speed(r.trans, r.fps).mean()
+    assert 2.5 < speed < 5.0  # a run, scaled to the SMPL legs
+    low = sole_heights(smplh, np.zeros(2, np.float32), aa_to_matrix(r.theta[::4]), r.trans[::4])
+    assert abs(np.percentile(low, 5)) < 0.01
 
 
 def test_preview_stage_writes_summary_and_images(tmp_path, clips, body):

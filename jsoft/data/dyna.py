@@ -1,5 +1,6 @@
 """Dyna-layout HDF5 files: one dataset '<subject>_<sequence>' of shape (V, 3, T) float32 per sequence,
-plus 'faces' (F, 3), as in the licensed `dyna_female.h5` / `dyna_male.h5` (and DFAUST's registrations).
+plus 'faces' (F, 3), as in the licensed `dyna_female.h5` / `dyna_male.h5` and DFAUST's
+`registrations_f.hdf5` / `registrations_m.hdf5` (the same layout, the same ten subjects).
 
 The same reader serves the real files and the simulated data the default pipeline writes, so every
 later stage treats both alike. Vertices are metres; frames are 60 fps (Dyna's capture rate).
@@ -8,10 +9,13 @@ later stage treats both alike. Vertices are metres; frames are 60 fps (Dyna's ca
         f.names                                # ['50004_hips', '50004_jiggle_on_toes', ...] sorted
         f.read("50004_hips")                   # (T, V, 3) float32, one sequence at a time
 
-File names seen in the wild for the same layout (formats.md 2.1) are all accepted, and any other
-`dyna*.h5` / `dyna*.hdf5`: dyna_female.h5, dyna_male.h5, dyna_dataset_f.h5, dyna_dataset_m.h5,
-dyna_female.hdf5, dyna_male.hdf5, dyna_female_zip.h5, dyna_female_small.h5, and our dyna.h5. Missing
-(subject, sequence) pairs are normal (the release lacks several) and are simply absent from `names`.
+File names seen in the wild for the same layout (docs/formats.md, section 3) are all accepted, and any other
+`dyna*.h5` / `dyna*.hdf5` or `registrations*.h5` / `.hdf5`: dyna_female.h5, dyna_male.h5,
+dyna_dataset_f.h5, dyna_dataset_m.h5, dyna_female.hdf5, dyna_male.hdf5, dyna_female_zip.h5,
+dyna_female_small.h5, DFAUST's registrations_f.hdf5 / registrations_m.hdf5, and our dyna.h5. Sequence
+names are '<subject>_<sequence>' in both releases ('50004_chicken_wings'; DFAUST adds `personal_move`
+and `running_on_spot_bugfix`). Missing (subject, sequence) pairs are normal (the releases lack several)
+and are simply absent from `names`.
 A damaged or mismatched file raises `InputError` with one line naming the file (never h5py's
 KeyError / RuntimeError / OSError).
 """
@@ -28,14 +32,18 @@ from jsoft.errors import InputError, describe
 # File names seen in the wild for the same layout; any of them is accepted.
 DYNA_NAMES = ("dyna_female.h5", "dyna_male.h5", "dyna_dataset_f.h5", "dyna_dataset_m.h5", "dyna_female.hdf5",
               "dyna_male.hdf5", "dyna_female_zip.h5", "dyna_female_small.h5", "dyna.h5")
-# A folder is searched for these (the names above and any other dyna*.h5 / dyna*.hdf5).
-DYNA_FILE_PATTERN = re.compile(r"^dyna[\w\-.]*\.(h5|hdf5)$", re.IGNORECASE)
-# The release's subjects and sequence names (formats.md 2.3): female ids first.
+DFAUST_NAMES = ("registrations_f.hdf5", "registrations_m.hdf5")
+# A folder is searched for these (the names above, any other dyna*.h5 / dyna*.hdf5, registrations*.h5 / .hdf5).
+DYNA_FILE_PATTERN = re.compile(r"^(dyna|registrations)[\w\-.]*\.(h5|hdf5)$", re.IGNORECASE)
+# The release's subjects and sequence names (docs/formats.md, section 3): female ids first.
 DYNA_FEMALE = ("50004", "50020", "50021", "50022", "50025")
 DYNA_MALE = ("50002", "50007", "50009", "50026", "50027")
 DYNA_SEQUENCES = ("hips", "knees", "light_hopping_stiff", "light_hopping_loose", "jiggle_on_toes", "one_leg_loose",
                   "shake_arms", "chicken_wings", "punching", "shake_shoulders", "shake_hips", "jumping_jacks",
                   "one_leg_jump", "running_on_spot")
+# DFAUST's registrations: the same subjects (50002 ... 50027) and motions, two more motions.
+DFAUST_SUBJECTS = tuple(sorted(DYNA_FEMALE + DYNA_MALE))
+DFAUST_SEQUENCES = DYNA_SEQUENCES + ("personal_move", "running_on_spot_bugfix")
 _NAME = re.compile(r"^(?P<subject>[^_]+)_(?P<sequence>.+)$")
 # What h5py and the HDF5 library raise on damaged files, depending on where the damage sits.
 _H5_ERRORS = (OSError, KeyError, RuntimeError, ValueError, TypeError, AttributeError, IndexError)
@@ -72,7 +80,8 @@ class DynaFile:
             self.paths = find_dyna_files(p)
             if not self.paths:
                 raise InputError(self.path, "holds no Dyna-layout file",
-                                 "dyna_female.h5 / dyna_male.h5 (or .hdf5, dyna_dataset_f.h5, ...) or dyna.h5")
+                                 "dyna_female.h5 / dyna_male.h5 (or .hdf5, dyna_dataset_f.h5, ...), DFAUST's "
+                                 "registrations_f.hdf5 / registrations_m.hdf5, or dyna.h5")
         elif p.exists():
             self.paths = [p]
         else:

@@ -1,4 +1,5 @@
-"""Motion input: BVH and AMASS readers, retargeting onto a body's rig, resampling by time, filtering, mirroring.
+"""Motion input: BVH and AMASS (SMPL / SMPL+H / SMPL-X) readers, retargeting between rigs, resampling by
+time, filtering, mirroring.
 
     clip = load_bvh(find_clip("09_10"))                         # BVHMotion, metres, Y up, 120 fps
     theta, trans, fps = retarget(clip, jsoft.body.default())    # (T, K, 3), (T, 3), 120.0
@@ -11,11 +12,15 @@ by name in `clips_folder()` ($JSOFT_MOCAP, else the 28 CMU clips shipped in jsof
 its README.md); file layouts are described in docs/formats.md.
 """
 from jsoft.motion.amass import (
+    FAMILY_JOINTS,
+    FPS_CORRECTIONS,
     PELVIS_APPROX,
     SMPLMotion,
     amass_files,
+    body_family,
     load_amass,
     load_amass_folder,
+    to_family,
     to_smpl24,
     z_up_to_y_up,
 )
@@ -40,6 +45,8 @@ from jsoft.motion.sources import (
     clips_folder,
     find_clip,
     is_bvh,
+    is_shape_only,
+    motion_files,
 )
 
 
@@ -47,7 +54,7 @@ __all__ = [
     "BVHMotion", "SMPLMotion", "Retargeted", "load", "load_bvh", "load_amass", "load_amass_folder", "amass_files",
     "forward_kinematics", "global_transforms", "retarget", "retarget_bvh", "retarget_smpl", "is_synthetic_tpose",
     "resample", "resample_times", "interpolate", "lowpass", "lowpass_rotations", "mirror", "mirror_joint_map",
-    "to_smpl24", "z_up_to_y_up", "CMU_UNIT", "PELVIS_APPROX", "PIPELINE_FPS",
-    "SHIPPED_CLIPS", "BVH_SUFFIXES", "CLIP_SUFFIXES", "clip_name", "clip_files", "clips_folder", "find_clip",
-    "is_bvh", "read_motion",
+    "to_smpl24", "to_family", "body_family", "z_up_to_y_up", "CMU_UNIT", "PELVIS_APPROX", "PIPELINE_FPS",
+    "FAMILY_JOINTS", "FPS_CORRECTIONS", "SHIPPED_CLIPS", "BVH_SUFFIXES", "CLIP_SUFFIXES", "clip_name", "clip_files",
+    "clips_folder", "find_clip", "is_bvh", "is_shape_only", "motion_files", "read_motion",
 ]

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import sys
 
 import numpy as np
 
@@ -38,6 +39,14 @@ CMU_UNIT = (1.0 / 0.45) * 2.54 / 100.0  # 0.056444...
 CMU_MB_MARKERS = frozenset({"Hips", "LHipJoint", "RHipJoint", "LowerBack", "LeftUpLeg", "RightUpLeg", "LThumb", "RThumb"})
 
 _AXES = ("X", "Y", "Z")
+# Rest-skeleton size (file units, see `skeleton_size`) -> unit, for a human rig of HUMAN_JOINTS or more
+# joints: (low, high, metres per unit, name). A human of 1.2-2.5 m measures 12-45 CMU units (the
+# cgspeed 3dsMax / Daz CMU conversions keep CMU's units under other joint names) or 45-100 inches.
+HUMAN_JOINTS = 10
+INCH = 0.0254
+UNIT_BANDS = ((0.5, 3.0, 1.0, "metres"), (12.0, 45.0, CMU_UNIT, "CMU ASF units (1/0.45 inch)"),
+              (45.0, 100.0, INCH, "inches"), (100.0, 300.0, 0.01, "centimetres"), (300.0, 3000.0, 0.001, "millimetres"))
+UNIT_BANDS_SMALL_RIG = ((0.5, 3.0, 1.0, "metres"), (40.0, 300.0, 0.01, "centimetres"), (300.0, 3000.0, 0.001, "millimetres"))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -386,35 +395,41 @@ def _axis_product(ang, order: str):
     return mats
 
 
-def detect_unit_scale(joint_names, offsets_raw: np.ndarray, parents) -> tuple[float, str]:
-    """(file unit -> metres, how it was decided) from the skeleton alone.
-
-    CMU-MB joint names mean CMU ASF units. Otherwise the largest extent of the rest joint positions
-    (about a human's height or arm span) decides: 0.5-3 units means metres, 40-300 centimetres,
-    300-3000 millimetres. Anything else (including inches and CMU units under other joint names, which
-    cannot be told apart from centimetres or from each other by size) is kept as is and flagged: pass
-    unit_scale for those files.
-    """
-    if len(CMU_MB_MARKERS & set(joint_names)) >= 6:
-        return CMU_UNIT, "detected: CMU MotionBuilder joint names, CMU ASF units (1/0.45 inch)"
+def skeleton_size(offsets_raw: np.ndarray, parents, ends=()) -> float:
+    """Largest extent of the rest joints and End Sites, file units: about a human's height (or T-pose arm span)."""
     rest = np.zeros_like(offsets_raw)
     for j, p in enumerate(parents):
         rest[j] = offsets_raw[j] + (rest[p] if p >= 0 else 0.0)
-    height = float(np.ptp(rest, axis=0).max()) if len(rest) > 1 else 0.0
-    if 0.5 <= height <= 3.0:
-        return 1.0, f"guessed metres from the rest skeleton's extent ({height:.3g} file units)"
-    if 40.0 <= height <= 300.0:
-        return 0.01, f"guessed centimetres from the rest skeleton's extent ({height:.3g} file units)"
-    if 300.0 <= height <= 3000.0:
-        return 0.001, f"guessed millimetres from the rest skeleton's extent ({height:.3g} file units)"
-    return 1.0, f"unknown units (rest skeleton extent {height:.3g} file units): kept as metres; pass unit_scale"
+    points = np.concatenate([rest, [rest[p] + np.asarray(o) for p, o in ends]]) if len(ends) else rest
+    return float(np.ptp(points, axis=0).max()) if len(points) > 1 else 0.0
+
+
+def detect_unit_scale(joint_names, offsets_raw: np.ndarray, parents, ends=()) -> tuple[float, str | None]:
+    """(file unit -> metres, how it was decided) from the skeleton alone; how is None for unknown units.
+
+    CMU-MB joint names mean CMU ASF units. Otherwise the rest skeleton's size (`skeleton_size`, about
+    the height of a standing human) decides, for a rig of HUMAN_JOINTS or more joints: 0.5-3 units is
+    metres, 12-45 CMU units (0.7-2.5 m: the CMU 3dsMax / Daz conversions, whose joints are named
+    otherwise), 45-100 inches, 100-300 centimetres, 300-3000 millimetres. A smaller rig is only told
+    metres, centimetres (40-300) or millimetres. Anything else is unknown: kept as is (pass unit_scale).
+    """
+    if len(CMU_MB_MARKERS & set(joint_names)) >= 6:
+        return CMU_UNIT, "detected: CMU MotionBuilder joint names, CMU ASF units (1/0.45 inch)"
+    size = skeleton_size(offsets_raw, parents, ends)
+    human = len(joint_names) >= HUMAN_JOINTS
+    bands = UNIT_BANDS if human else UNIT_BANDS_SMALL_RIG
+    for lo, hi, scale, unit in bands:
+        if lo <= size < hi:
+            return scale, f"guessed {unit} from the rest skeleton's size ({size:.3g} file units, {len(joint_names)} joints)"
+    return 1.0, None
 
 
 def load_bvh(path: str | os.PathLike, unit_scale: float | None = None, up: str = "y") -> BVHMotion:
     """Read a BVH file, plain text or gzip-compressed (the shipped clips are `.bvh.gz`).
 
     unit_scale: metres per file unit; None detects it (CMU-MB skeletons: 0.056444; otherwise a guess
-      from the skeleton's size) and records what was done in `meta["units"]`.
+      from the skeleton's size, `detect_unit_scale`) and records what was done in `meta["units"]`;
+      unknown units are kept as metres with a warning line on stderr.
     up: "y" (the BVH convention; nothing is changed) or "z" (a Z-up file: the root rotation and position
       are turned by -90 deg about X so that the result is Y up; offsets stay in the file's frame).
     Raises InputError (one line, with the line number) for any malformed or truncated file.
@@ -458,7 +473,11 @@ def load_bvh(path: str | os.PathLike, unit_scale: float | None = None, up: str =
     parents = tuple(j["parent"] for j in joints)
     offsets_raw = np.array([j["offset"] for j in joints], np.float64)
     if unit_scale is None:
-        scale, how = detect_unit_scale(names, offsets_raw, parents)
+        scale, how = detect_unit_scale(names, offsets_raw, parents, ends)
+        if how is None:
+            size = skeleton_size(offsets_raw, parents, ends)
+            how = f"unknown units (rest skeleton {size:.3g} file units across): kept as metres; pass unit_scale"
+            print(f"jsoft.motion: warning: {path}: {how}", file=sys.stderr)
     else:
         scale, how = float(unit_scale), "given by the caller"
         if not np.isfinite(scale) or scale <= 0:

@@ -11,7 +11,7 @@ import numpy as np
 
 from jsoft.errors import InputError
 from jsoft.files import read_npz
-from jsoft.motion.amass import load_amass
+from jsoft.motion.amass import body_family, compatible_shapes, load_amass
 from jsoft.motion.bvh import load_bvh
 from jsoft.motion.resample import PIPELINE_FPS, resample
 from jsoft.motion.retarget import retarget
@@ -30,8 +30,8 @@ def load(path, **kwargs):
 def read_motion(path, body, beta=None, fps: float = PIPELINE_FPS, max_frames: int | None = None):
     """theta (T, K, 3), trans (T, 3) metres at `fps` on `body`'s rig, from a motion file.
 
-    Accepts a BVH file (.bvh or .bvh.gz) or an AMASS sequence .npz (both retargeted with `retarget`, at
-    shape `beta`, default the mean), or a .npz of an already retargeted motion with arrays theta
+    Accepts a BVH file (.bvh or .bvh.gz) or an AMASS sequence .npz of any SMPL family (both retargeted
+    with `retarget`, at shape `beta`, default the mean: onto any body, the default CMU-rig one included), or a .npz of an already retargeted motion with arrays theta
     (T, K, 3), trans (T, 3) and fps (). Other rates are resampled by time; `max_frames` keeps the first frames.
     """
     path = Path(path)
@@ -44,7 +44,10 @@ def read_motion(path, body, beta=None, fps: float = PIPELINE_FPS, max_frames: in
         if {"theta", "trans", "fps"} <= set(arrays):
             theta, trans, src_fps = arrays["theta"], arrays["trans"], float(arrays["fps"])
         else:
-            theta, trans, src_fps = retarget(load_amass(path, body=body), body)
+            seq = load_amass(path)
+            if compatible_shapes(seq.family, body_family(body)):  # the body's own J0 is the exact pivot
+                seq = load_amass(path, body=body)
+            theta, trans, src_fps = retarget(seq, body, beta)
     else:
         raise InputError(path, f"unknown motion format {path.suffix!r}", "a BVH file (.bvh, .bvh.gz) or an AMASS .npz")
     theta = np.asarray(theta, np.float32)

@@ -1,10 +1,14 @@
-"""Retargeting motion onto a body's rig: CMU-MB BVH onto the default body, SMPL poses onto SMPL bodies.
+"""Retargeting motion between rigs: CMU-MB BVH onto the default body or an SMPL-family body, SMPL /
+SMPL+H / SMPL-X sequences (AMASS) onto SMPL-family bodies or the default CMU-rig body.
 
     r = retarget(load_bvh("09_10.bvh"), jsoft.body.default())
     theta, trans, fps = r          # (T, K, 3) axis-angle, (T, 3) metres, 120.0
+    r = retarget(load_amass("01_01_poses.npz"), jsoft.body.default())    # AMASS on the CMU rig
 
-BVH -> body, by global rotations. Both rigs are posed by rotations that act in world-aligned frames,
-but their rest poses differ: the BVH rest (all channels zero) is a T-pose with splayed thighs, the
+Between SMPL-family rigs the poses go over by joint name (`retarget_smpl`). Between other rigs, a
+source goes onto a body by global rotations, described here for BVH (an SMPL source works the same
+way, with SMPL's zero pose as its binding T-pose and joints matched through CMU_TO_SMPL). Both rigs
+are posed by rotations that act in world-aligned frames, but their rest poses differ: the BVH rest (all channels zero) is a T-pose with splayed thighs, the
 body rests in an A-pose and `body.tpose` (K, 3) takes it to a T-pose. A binding frame B of the clip
 is a T-pose of the captured skeleton (CMU clips: the synthetic frame 0). For each body joint j with
 a BVH joint of the same name, with G_j(t) the BVH global rotation at frame t, G^B_j the one at the
@@ -41,23 +45,46 @@ import numpy as np
 from jsoft.body import hostmath
 from jsoft.errors import InputError
 from jsoft.motion._batch import aa_to_matrix, matrix_to_aa
-from jsoft.motion.amass import SMPLMotion
+from jsoft.motion.amass import FAMILY_JOINTS, FAMILY_NAMES, SMPLMotion, body_family, family_parents, to_family
 from jsoft.motion.bvh import BVHMotion, global_transforms
 
 # Other spellings of the same joints (MakeHuman's cmu_mb rig vs the CMU BVH files).
 ALIASES = {"LeftHandFinger1": "LeftHandIndex1", "RightHandFinger1": "RightHandIndex1",
            "LeftHandIndex1": "LeftHandFinger1", "RightHandIndex1": "RightHandFinger1"}
+# The same joints in the CMU-MB rig and the SMPL family (smplx's names; SMPL+H / SMPL-X share the first
+# 22): each pair rotates the same bone (SMPL's left_hip turns the thigh, as CMU's LeftUpLeg does).
+# CMU's LHipJoint / RHipJoint, Neck1 and the finger joints have no SMPL counterpart and follow their parent.
+CMU_TO_SMPL = {"Hips": "pelvis", "LeftUpLeg": "left_hip", "LeftLeg": "left_knee", "LeftFoot": "left_ankle",
+               "LeftToeBase": "left_foot", "RightUpLeg": "right_hip", "RightLeg": "right_knee",
+               "RightFoot": "right_ankle", "RightToeBase": "right_foot", "LowerBack": "spine1", "Spine": "spine2",
+               "Spine1": "spine3", "Neck": "neck", "Head": "head", "LeftShoulder": "left_collar",
+               "LeftArm": "left_shoulder", "LeftForeArm": "left_elbow", "LeftHand": "left_wrist",
+               "RightShoulder": "right_collar", "RightArm": "right_shoulder", "RightForeArm": "right_elbow",
+               "RightHand": "right_wrist"}
+SMPL_TO_CMU = {v: k for k, v in CMU_TO_SMPL.items()}
 # Joints with little marker support in CMU captures (they flip by up to 180 deg).
 END_JOINT_WORDS = ("Thumb", "FingerBase", "HandIndex", "HandFinger", "ToeBase")
-# Limb joints whose bone direction is matched exactly at the binding pose (see the module docstring).
-ALIGN_JOINTS = ("LeftUpLeg", "LeftLeg", "RightUpLeg", "RightLeg", "LeftArm", "LeftForeArm", "RightArm", "RightForeArm")
-# Leg joints: the ankles give the leg length (root joint down to the ankles).
-LEG = (("LeftUpLeg", "LeftFoot"), ("RightUpLeg", "RightFoot"))
-FEET = ("LeftFoot", "RightFoot", "LeftToeBase", "RightToeBase")
+# Limb joints whose bone direction is matched exactly at the binding pose (see the module docstring),
+# named in either rig.
+ALIGN_JOINTS = ("LeftUpLeg", "LeftLeg", "RightUpLeg", "RightLeg", "LeftArm", "LeftForeArm", "RightArm", "RightForeArm",
+                "left_hip", "left_knee", "right_hip", "right_knee", "left_shoulder", "left_elbow", "right_shoulder",
+                "right_elbow")
+# The ankles give the leg length (root joint down to the ankles).
+ANKLES = ("LeftFoot", "RightFoot", "left_ankle", "right_ankle")
+FEET = ("LeftFoot", "RightFoot", "LeftToeBase", "RightToeBase", "left_ankle", "right_ankle", "left_foot", "right_foot")
 # Joints given their REST world orientation in the body's binding pose: the body's T-pose turns the
 # legs by a few degrees (LHipJoint ~10 deg), which would tilt the soles ~6 deg and sink one edge of each
 # foot by ~1.3 cm whenever the captured foot is flat; the rest pose stands flat on y = 0.
-FLAT_JOINTS = ("LeftFoot", "RightFoot")
+FLAT_JOINTS = ("LeftFoot", "RightFoot", "left_ankle", "right_ankle")
+# Rest joints (m, Y up, facing +Z) of an average SMPL body, the first 22 joints that SMPL, SMPL+H and
+# SMPL-X share: rounded, approximate, used for bone directions and leg length when no SMPL-family body
+# is given (`source_body=`). The pelvis is PELVIS_APPROX.
+SMPL_REST_APPROX = np.array([
+    [0.0, -0.24, 0.028], [0.06, -0.33, 0.015], [-0.06, -0.33, 0.015], [0.0, -0.13, 0.0], [0.1, -0.71, 0.01],
+    [-0.1, -0.71, 0.01], [0.0, 0.01, 0.01], [0.085, -1.11, -0.03], [-0.085, -1.11, -0.03], [0.0, 0.065, 0.03],
+    [0.115, -1.165, 0.09], [-0.115, -1.165, 0.09], [0.0, 0.28, -0.01], [0.075, 0.19, 0.0], [-0.075, 0.19, 0.0],
+    [0.0, 0.37, 0.04], [0.17, 0.23, -0.015], [-0.17, 0.23, -0.015], [0.43, 0.21, -0.035], [-0.43, 0.21, -0.035],
+    [0.68, 0.22, -0.035], [-0.68, 0.22, -0.035]])
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,41 +112,94 @@ class Retargeted:
 def retarget(motion, body, beta=None, **kwargs) -> Retargeted:
     """A BVHMotion or SMPLMotion onto `body` (at shape beta, default the mean shape).
 
-    BVH keyword options (see `retarget_bvh`): binding, end_joints, align, floor, drop_tpose, drop_zero.
+    Keyword options: see `retarget_bvh` (BVH) and `retarget_smpl` (SMPL-family sequences).
     """
     if isinstance(motion, SMPLMotion):
-        return retarget_smpl(motion, body, **kwargs)
+        return retarget_smpl(motion, body, beta, **kwargs)
     if isinstance(motion, BVHMotion):
         return retarget_bvh(motion, body, beta, **kwargs)
     raise TypeError(f"cannot retarget a {type(motion).__name__} (expected BVHMotion or SMPLMotion)")
 
 
-def retarget_smpl(motion: SMPLMotion, body) -> Retargeted:
-    """SMPL poses onto a body with the same 24 joints: the identity (no change of rig is needed)."""
-    if body.num_joints != motion.theta.shape[1]:
-        raise InputError(motion.path, f"{motion.theta.shape[1]}-joint SMPL poses cannot drive a {body.num_joints}-joint body",
-                         "an SMPL body with the same joints")
-    meta = dict(motion.meta, retarget="identity (same joint set)", source_fps=motion.fps)
-    return Retargeted(np.asarray(motion.theta, np.float32), np.asarray(motion.trans, np.float32), float(motion.fps),
-                      tuple(body.joint_names), meta)
+def retarget_smpl(motion: SMPLMotion, body, beta=None, *, source_body=None, hands: str = "index1",
+                  align=ALIGN_JOINTS, flat=FLAT_JOINTS, floor: str = "feet") -> Retargeted:
+    """An SMPL / SMPL+H / SMPL-X sequence onto `body`.
+
+    A body of the SMPL family gets the poses by joint name (`to_family`: the identity for the same
+    family, an explicit conversion recorded in meta["retarget"] otherwise; hands as there) and the
+    translation that keeps the posed pelvis where the sequence has it: trans' = pelvis + trans - J0'
+    (J0' of the body at beta; with beta None and the same family, trans is kept: the sequence's shape).
+    Any other body (the default CMU-rig body) is driven like a BVH clip (module docstring): SMPL's rest
+    pose is its binding T-pose, joints matched through CMU_TO_SMPL, limb bones direction-matched, root
+    path scaled by leg length, feet put on the floor. The SMPL rest joints come from `source_body` (an
+    SMPL-family body, at the sequence's betas) or SMPL_REST_APPROX.
+    """
+    meta = dict(motion.meta, source_fps=motion.fps)
+    family = body_family(body)
+    if family is not None:
+        theta, note = to_family(motion.theta, motion.family, family, hands)
+        posed_pelvis = np.asarray(motion.pelvis, np.float64) + motion.trans
+        if beta is None and family == motion.family:
+            trans = np.asarray(motion.trans, np.float64)
+        else:
+            from jsoft.body.lbs import joints as body_joints
+
+            b = np.zeros(body.num_betas, np.float32) if beta is None else np.asarray(beta, np.float32)
+            trans = posed_pelvis - np.asarray(body_joints(body, b)[0], np.float64)
+            if family != motion.family:
+                note += f"; the sequence's {len(motion.betas)} betas are not used (another shape space)"
+        meta["retarget"] = "identity (same joint set)" if family == motion.family else note
+        return Retargeted(theta.astype(np.float32), trans.astype(np.float32), float(motion.fps), tuple(body.joint_names), meta)
+
+    k = len(SMPL_REST_APPROX)  # the 22 body joints every family shares (same names and parents)
+    parents = family_parents("smpl")[:k]
+    if source_body is not None:
+        from jsoft.body.lbs import joints as body_joints
+
+        if body_family(source_body) is None:
+            raise InputError(motion.path, "source_body is not an SMPL-family body", "an SMPL, SMPL+H or SMPL-X body")
+        b = np.zeros(source_body.num_betas, np.float32)
+        n = min(len(motion.betas), len(b))
+        b[:n] = motion.betas[:n]
+        rest = np.asarray(body_joints(source_body, b), np.float64)[:k]
+        meta["source_rest"] = "joints of the given source body at the sequence's betas"
+    else:
+        rest = SMPL_REST_APPROX
+        meta["source_rest"] = "SMPL_REST_APPROX (approximate average SMPL joints)"
+    names = FAMILY_JOINTS["smpl"][:k]
+    src = _match_joints(body.joint_names, names)
+    if src[0] < 0 or not any(j >= 0 for j in src[1:]):
+        raise InputError(motion.path, f"the body's joints ({', '.join(body.joint_names[:4])}, ...) match no SMPL joint",
+                         "an SMPL-family body or a CMU-MB rig body (jsoft.body.default())")
+    g, p = hostmath.forward_kinematics(parents, aa_to_matrix(motion.theta[:, :k]).astype(np.float64), rest)
+    root = np.asarray(motion.pelvis, np.float64) + motion.trans
+    meta["retarget"] = f"{FAMILY_NAMES[motion.family]} -> {body.info.get('rig', 'body')} by joint correspondence and bone directions"
+    theta, trans = _onto_body(body, beta, src, g, np.broadcast_to(np.eye(3), (k, 3, 3)), rest, root, parents,
+                              _ankles(names), motion.fps, align, flat, floor, meta)
+    meta["binding"] = "rest (SMPL's zero pose)"
+    return Retargeted(theta.astype(np.float32), np.asarray(trans, np.float32), float(motion.fps), tuple(body.joint_names), meta)
 
 
 # ---------------------------------------------------------------------------------------------------
-# BVH
+# Between rigs: BVH onto a body, SMPL onto a CMU-rig body
 
 
-def _match_joints(body_names, bvh_names) -> list[int]:
-    """For each body joint, the index of the same-named (or aliased) BVH joint, or -1."""
-    index = {n: i for i, n in enumerate(bvh_names)}
+def _match_joints(body_names, source_names) -> list[int]:
+    """For each body joint, the index of the same-named, aliased or corresponding source joint, or -1."""
+    index = {n: i for i, n in enumerate(source_names)}
     out = []
     for n in body_names:
-        if n in index:
-            out.append(index[n])
-        elif ALIASES.get(n) in index:
-            out.append(index[ALIASES[n]])
+        for cand in (n, ALIASES.get(n), CMU_TO_SMPL.get(n), SMPL_TO_CMU.get(n)):
+            if cand in index:
+                out.append(index[cand])
+                break
         else:
             out.append(-1)
     return out
+
+
+def _ankles(names) -> list[int]:
+    return [i for i, n in enumerate(names) if n in ANKLES]
 
 
 def _swing(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -150,12 +230,21 @@ def is_synthetic_tpose(motion: BVHMotion, frame: int = 0) -> bool:
     return bool(row.size) and bool(np.all(row == np.round(row))) and bool(np.any(row != 0))
 
 
-def _leg_length(names, p) -> float:
+def _leg_length(ankles, p) -> float:
     """Mean vertical distance from the root (pelvis) joint down to the ankles in one pose (positions p)."""
-    ankles = [names.index(a) for _, a in LEG if a in names]
     if not ankles:
-        raise ValueError(f"no ankles found (need joints {[a for _, a in LEG]})")
+        raise ValueError(f"no ankles found (need joints among {ANKLES})")
     return float(np.mean(p[0, 1] - p[ankles, 1]))
+
+
+def _tpose(body) -> np.ndarray:
+    """(K, 3) rotations from the body's rest pose to a T-pose: its `tpose`, zero for SMPL (rests in a T-pose)."""
+    if body.tpose is not None:
+        return np.asarray(body.tpose)
+    if body_family(body) is not None:
+        return np.zeros((body.num_joints, 3), np.float32)
+    raise InputError(None, f"body {body.info.get('name', '?')} has no tpose field",
+                     "a body with rest-to-T-pose rotations (jsoft.body.default() has them) or an SMPL-family body")
 
 
 def sole_heights(body, beta, rot, trans, rest=None):
@@ -200,9 +289,6 @@ def retarget_bvh(motion: BVHMotion, body, beta=None, *, binding="auto", end_join
     drop_tpose: "auto" (drop frame 0 when synthetic), True or False. drop_zero: drop / bridge all-zero frames.
     Returns Retargeted with theta (T', K, 3), trans (T', 3), fps = motion.fps.
     """
-    if body.tpose is None:
-        raise InputError(None, f"body {body.info.get('name', '?')} has no tpose field",
-                         "a body with rest-to-T-pose rotations (jsoft.body.default() has them)")
     names = list(body.joint_names)
     src = _match_joints(names, motion.joint_names)
     if src[0] < 0 or not any(s >= 0 for s in src[1:]):
@@ -257,14 +343,35 @@ def retarget_bvh(motion: BVHMotion, body, beta=None, *, binding="auto", end_join
         bind_motion = motion.select_frames(slice(int(binding), int(binding) + 1))
     g_bind, p_bind = (a[0] for a in global_transforms(bind_motion, bind_local[None]))
 
-    # -- body T-pose --------------------------------------------------------------------------------
+    theta, trans = _onto_body(body, beta, src, g_clip, g_bind, p_bind, p_clip[:, src[0]], motion.parents,
+                              _ankles(motion.joint_names), motion.fps, align, flat, floor, meta)
+    meta["binding"] = binding if binding == "rest" else int(binding)
+
+    # -- bridge interior dropped frames ------------------------------------------------------------
+    if len(bridged):
+        from jsoft.motion.resample import resample_times
+
+        frames = np.arange(first, last + 1)
+        good = keep[first:last + 1]
+        theta, trans = resample_times(theta[good], trans[good], frames[good], frames)
+    return Retargeted(theta.astype(np.float32), np.asarray(trans, np.float32), float(motion.fps), tuple(names), meta)
+
+
+def _onto_body(body, beta, src, g_src, g_bind, p_bind, root_src, src_parents, src_ankles, fps, align, flat, floor, meta):
+    """theta (T, K, 3), trans (T, 3) on `body` from a source rig's motion (the module docstring's recipe).
+
+    src[k]: the source joint of body joint k (-1: none); g_src (T, J, 3, 3) source world rotations per
+    frame; g_bind (J, 3, 3), p_bind (J, 3) at the binding (T-)pose; root_src (T, 3) source root world
+    positions (m); src_parents, src_ankles: the source's tree and ankle joints. Fills meta.
+    """
     from jsoft.body.lbs import joints as body_joints
 
+    names = list(body.joint_names)
     beta = np.zeros(body.num_betas, np.float32) if beta is None else np.asarray(beta, np.float32)
     rest = np.asarray(body_joints(body, beta), np.float64)
-    g_t, p_t = hostmath.forward_kinematics(body.parents, aa_to_matrix(np.asarray(body.tpose)).astype(np.float64), rest)
+    g_t, p_t = hostmath.forward_kinematics(body.parents, aa_to_matrix(_tpose(body)).astype(np.float64), rest)
 
-    # -- the body's binding pose: its T-pose with the aligned bones turned onto the clip's ------------
+    # -- the body's binding pose: its T-pose with the aligned bones turned onto the source's ----------
     # Built top-down so that a joint below an aligned bone keeps its T-pose LOCAL rotation (a hand
     # follows its lowered forearm) and then, if aligned itself, swings its own bone into place.
     body_children: dict[int, list[int]] = {}
@@ -281,24 +388,23 @@ def retarget_bvh(motion: BVHMotion, body, beta=None, *, binding="auto", end_join
         if n not in align or src[k] < 0 or len(kids) != 1 or src[kids[0]] < 0:
             continue
         jc = src[kids[0]]
-        if motion.parents[jc] != src[k]:
+        if src_parents[jc] != src[k]:
             continue
-        d_bvh = p_bind[jc] - p_bind[src[k]]
+        d_src = p_bind[jc] - p_bind[src[k]]
         d_body = g_a[k] @ (rest[kids[0]] - rest[k])
-        if np.linalg.norm(d_bvh) < 1e-6 or np.linalg.norm(d_body) < 1e-6:
+        if np.linalg.norm(d_src) < 1e-6 or np.linalg.norm(d_body) < 1e-6:
             continue
-        g_a[k] = _swing(d_body, d_bvh) @ g_a[k]
+        g_a[k] = _swing(d_body, d_src) @ g_a[k]
         aligned.append(n)
     meta["aligned_joints"] = aligned
 
     # -- compose globals, then back to locals --------------------------------------------------------
-    t = g_clip.shape[0]
+    t = g_src.shape[0]
     g_new = np.empty((t, len(names), 3, 3))
     for k, par in enumerate(body.parents):
         j = src[k]
         if j >= 0:
-            offset = g_bind[j].T @ g_a[k]  # (G^B_j)^-1 G^A_k, constant over time
-            g_new[:, k] = g_clip[:, j] @ offset
+            g_new[:, k] = g_src[:, j] @ (g_bind[j].T @ g_a[k])  # (G^B_j)^-1 G^A_k, constant over time
         else:
             # No counterpart: keep the binding pose's local rotation under the (retargeted) parent.
             g_new[:, k] = g_new[:, par] @ (g_a[par].T @ g_a[k]) if par >= 0 else g_a[k]
@@ -308,15 +414,13 @@ def retarget_bvh(motion: BVHMotion, body, beta=None, *, binding="auto", end_join
     theta = matrix_to_aa(loc)
 
     # -- root translation: scaled by leg length, then the floor ------------------------------------
-    leg_bvh = _leg_length(list(motion.joint_names), p_bind)
-    leg_body = _leg_length(names, p_t)
-    scale = leg_body / leg_bvh
-    root_world = scale * p_clip[:, src[0]]
-    trans = root_world - rest[0]
-    meta.update(scale=scale, leg_length_clip_m=leg_bvh, leg_length_body_m=leg_body,
-                binding=binding if binding == "rest" else int(binding))
+    leg_src = _leg_length(src_ankles, p_bind)
+    leg_body = _leg_length(_ankles(names), p_t)
+    scale = leg_body / leg_src
+    trans = scale * np.asarray(root_src, np.float64) - rest[0]
+    meta.update(scale=scale, leg_length_clip_m=leg_src, leg_length_body_m=leg_body)
     if floor == "feet":
-        stride = max(1, int(round(motion.fps / 30.0)))  # a 30 Hz sample is plenty for a percentile
+        stride = max(1, int(round(fps / 30.0)))  # a 30 Hz sample is plenty for a percentile
         low = sole_heights(body, beta, loc[::stride], trans[::stride], rest)
         if low is not None:
             lift = -float(np.percentile(low, 5))
@@ -328,12 +432,4 @@ def retarget_bvh(motion: BVHMotion, body, beta=None, *, binding="auto", end_join
         meta["floor"] = {"mode": "none"}
     else:
         raise ValueError(f"floor={floor!r} (expected 'feet' or 'none')")
-
-    # -- bridge interior dropped frames ------------------------------------------------------------
-    if len(bridged):
-        from jsoft.motion.resample import resample_times
-
-        frames = np.arange(first, last + 1)
-        good = keep[first:last + 1]
-        theta, trans = resample_times(theta[good], trans[good], frames[good], frames)
-    return Retargeted(theta.astype(np.float32), np.asarray(trans, np.float32), float(motion.fps), tuple(names), meta)
+    return theta, trans
