@@ -105,6 +105,9 @@ def test_suite_writes_required_keys_and_table(tiny_results, tmp_path):
     lim = r["inference"]["limits"]
     assert lim["dispatch_floor_ms"] > 0 and lim["decoder_matvec"]["gb_per_s"] > 0
     assert r["inference"]["memory"]["peak_rss_mb"] > 0
+    for peer, module in (("onnx", "onnxruntime"), ("torch", "torch")):
+        got = r["inference"][peer]
+        assert (got["step_ms"] > 0) if _installed(module) else (got["step_ms"] is None and "skipped" in got["status"])
 
     json_path, md_path = bench.write_results(r, tmp_path / "out" / "bench.json")
     assert json.loads(json_path.read_text())["format"] == bench.FORMAT
@@ -112,6 +115,55 @@ def test_suite_writes_required_keys_and_table(tiny_results, tmp_path):
     assert table.startswith("| measure | value | target | met |")
     assert "<= 0.5" in table and ">= 30,000" in table and ">= 50" in table and ">= 250" in table
     assert "load average" in table
+
+
+def _installed(module: str) -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec(module) is not None
+
+
+def test_peers_skip_with_a_line_when_packages_are_missing(monkeypatch):
+    from jsoft.bench import peer
+    from test_export import cached_model
+
+    params, _ = cached_model("toy")
+    monkeypatch.setitem(sys.modules, "onnxruntime", None)  # import fails as if not installed
+    lines = []
+    thunks, skipped = peer.peer_thunks(params, {}, progress=lines.append)
+    assert thunks == {} and set(skipped) == {"onnx", "torch"} and "onnxruntime" in lines[0]
+
+
+def test_peers_run_the_exported_frame():
+    """onnxruntime and the PyTorch twin step the toy model's frame and thread its carry."""
+    pytest.importorskip("onnxruntime", reason="onnxruntime not installed (pip install .[export])")
+    from jsoft.bench import peer
+    from test_export import cached_model
+
+    params, _ = cached_model("toy")
+    from jsoft.bench.model import frame_inputs
+
+    theta, trans, beta, _ = frame_inputs(params, None)
+    inputs = {"theta": theta, "trans": trans, "beta": beta}
+    thunks, skipped = peer.peer_thunks(params, {k: __import__("numpy").asarray(v) for k, v in inputs.items()},
+                                       progress=lambda s: None)
+    assert {"onnx_1_thread", "onnx_2_threads"} <= set(thunks)
+    assert ("torch_eager" in thunks) == _installed("torch") and ("torch" in skipped) != _installed("torch")
+    for thunk in thunks.values():
+        assert thunk() == 1 and thunk() == 1
+    if _installed("torch"):  # the twin computes what onnxruntime computes
+        import numpy as np
+
+        from jsoft.export.to_onnx import stream_graph
+
+        model, meta = stream_graph(params)
+        sess = peer._session(model.SerializeToString(), 1)
+        feeds = {**{k: np.asarray(v) for k, v in inputs.items()},
+                 **{i["name"]: np.zeros(i["shape"], i["dtype"]) for i in meta["inputs"][3:]}}
+        want = dict(zip([o.name for o in sess.get_outputs()], sess.run(None, feeds)))
+        got = peer.torch_twin(model)(feeds)
+        for name, value in want.items():
+            np.testing.assert_allclose(got[name], value, atol=1e-6)
 
 
 @pytest.mark.slow

@@ -7,7 +7,7 @@
     # scaling over devices: python -m jsoft.bench.scaling
 
 One module per benchmarked thing: `inference` (one streaming avatar split like the paper, variants,
-many avatars, limits), `flags` (XLA CPU option sets), `training`, `body` (skin / unskin), `fit` and
+many avatars, limits), `peer` (the same frame in onnxruntime and a PyTorch-eager twin), `flags` (XLA CPU option sets), `training`, `body` (skin / unskin), `fit` and
 `sim` (run in a child process with a time limit, `external`), `scaling` (data-parallel paths over
 devices, its own CLI), `demo` (the viewer's frame rate: `python -m experiments.run demo --bench N`);
 beside them `timing` (interleaved rounds, thunks, XLA's analysis), `machine`, `model` (the timed
@@ -19,7 +19,9 @@ described in `machine_info` (CPU, caches, cores, memory, versions, backend, XLA_
 load average before and after: above the core count, every time here is pessimistic.
 
 bench.json (format "jsoft-bench-1"): `machine`, `load_average` {before, after}, `model`, `inference`
-{step_ms, timings, frames_per_s {"1", "16", "256"}, batched, limits, memory, flags, compile_s}, `fit`,
+{step_ms, onnx {step_ms, onnx_1_thread, onnx_2_threads}, torch {step_ms, torch_eager}, pruning, timings,
+frames_per_s {"1", "16", "256"}, batched, limits, memory, flags, compile_s} (onnx / torch step_ms null with a
+"status" line when onnxruntime / torch are missing: extras `export`, `peer`), `fit`,
 `sim` {status, frames_per_s, compile_s, detail}, `train` {ae, pose, regress: steps_per_s, samples_per_s,
 step_ms, compile_s}, `body` {skin_ms, unskin_ms: {single, batched}}, `peak_rss_mb`, `wall_s`. Numbers
 with a target are {"value", "target", "unit", "better", "met"} ("better" is "lower" for times, "higher"

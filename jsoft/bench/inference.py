@@ -3,7 +3,9 @@
 The one-avatar frame is `jsoft.stream_step` (pose encoder, causal descriptor, GRU regressor, decoder)
 jitted as one call; its parts are timed each as its own call. Variants answer one question each: the
 params baked into the executable, the carry donated, dispatch overlapping computation, bfloat16 and
-float16 decoder weights, the decoder not folded (`jsoft.for_inference`). Many avatars: `jsoft.apply`
+float16 decoder weights, the decoder not folded (`jsoft.for_inference`), the baked frame as an AOT-compiled
+object called directly, the decoder with the columns of vertices that never move pruned. The same frame
+outside JAX (`peer`): onnxruntime with 1 and 2 threads, a PyTorch-eager twin, as ratios. Many avatars: `jsoft.apply`
 on (N, T, D) and whole streaming frames. The limits say what bounds the frame: the dispatch floor,
 passing the param tree, the weights one frame reads, the decoder's last layer, one large call.
 """
@@ -17,8 +19,9 @@ import jax.numpy as jnp
 import numpy as np
 
 import jsoft
-from jsoft.bench.machine import peak_rss_mb
+from jsoft.bench.machine import memory_bandwidth_gb_per_s, peak_rss_mb
 from jsoft.bench.model import decoder_last_layer, frame_inputs
+from jsoft.bench.peer import peer_thunks
 from jsoft.bench.targets import PAPER_MS, TARGETS, target
 from jsoft.bench.timing import blocking, compile_fn, interleaved, streaming, time_with_faults
 from jsoft.models import pose_ae, regressor, soft_ae
@@ -35,6 +38,28 @@ def _closed_stream(params: dict):
         return jsoft.stream_step(params, carry, theta_t, trans_t, beta)
 
     return frame
+
+
+def pruned_decoder(sp: dict, tol: float = 1e-7):
+    """(decode(z) (L,) -> (V, 3) with the columns of vertices that never move dropped, fraction dropped).
+
+    A vertex never moves when its folded weight rows (all but the bias row) are below `tol` (metres per
+    unit of the last hidden layer): its offset is the constant bias; the matmul reads only the other
+    columns and adds them into it. The hidden layers are `soft_ae.decode`'s (no accessor for them yet).
+    """
+    from jsoft import nn
+
+    dec = soft_ae.for_inference(sp)["decoder"]
+    w = np.asarray(dec["folded"])
+    moves = np.repeat(np.abs(w[:-1].reshape(w.shape[0] - 1, -1, 3)).max((0, 2)) > tol, 3)
+    cols, w_kept, bias = jnp.asarray(np.flatnonzero(moves)), jnp.asarray(w[:-1][:, moves]), jnp.asarray(w[-1])
+    config = nn.ResidualConfig(soft_ae.ACTIVATION)
+
+    def decode(z):
+        h = nn.apply_residual_stack(dec["res"], nn.apply_dense(dec["up"], z), config)
+        return bias.at[cols].add(h @ w_kept).reshape(-1, 3)
+
+    return decode, float(1.0 - moves.mean())
 
 
 def bench_inference(params: dict, *, rounds: int = 30, avatars=(1, 16, 256), frames_per_call: int = FRAMES_PER_CALL,
@@ -88,20 +113,35 @@ def bench_inference(params: dict, *, rounds: int = 30, avatars=(1, 16, 256), fra
         thunks["decoder_unfolded"] = blocking(jax.jit(soft_ae.decode), raw["soft_ae"], z)
         f_raw = jax.jit(jsoft.stream_step)
         thunks["whole_frame_unfolded"] = streaming(lambda c: f_raw(raw, c, theta, trans, beta), carry)
+        # The baked frame compiled ahead of time and called as an object: no jit cache lookup per call.
+        aot = jax.jit(_closed_stream(params)).lower(carry, theta, trans, beta).compile()
+        thunks["compiled_object"] = streaming(lambda c: aot(c, theta, trans, beta), carry)
+        pruned, pruned_fraction = pruned_decoder(raw["soft_ae"])
+        thunks["decoder_pruned"] = blocking(jax.jit(pruned), z)
+        thunks["decoder_baked"] = blocking(jax.jit(lambda z: soft_ae.decode(sp, z)), z)  # pruned's like for like
+        pruned_mm = 1e3 * float(jnp.max(jnp.abs(jax.jit(pruned)(z) - dec(sp, z))))
+    # The same frame outside JAX, interleaved with it: onnxruntime (1, 2 threads), PyTorch eager.
+    peers, peer_skipped = peer_thunks(raw, {"theta": np.asarray(theta), "trans": np.asarray(trans),
+                                            "beta": np.asarray(beta)}, progress)
+    thunks.update(peers)
     progress(f"  compiled (whole frame {frame_s:.1f} s); timing {len(thunks)} calls interleaved, {rounds} rounds")
     t = interleaved(thunks, rounds=rounds, calls=10, baseline="whole_frame")
     progress(f"  parts: encoder {t['pose_encoder']['median_ms']:.3f} ms, regressor {t['regressor']['median_ms']:.3f} ms,"
              f" decoder {t['decoder']['median_ms']:.3f} ms; jsoft.step {t['jsoft_step']['median_ms']:.3f} ms; whole "
              f"frame {t['whole_frame']['median_ms']:.3f} ms (min {t['whole_frame']['min_ms']:.3f}, CPU "
              f"{t['whole_frame']['cpu_ms']:.3f})")
+    if peers:
+        progress("  outside JAX, ratio to the whole frame: " + ", ".join(f"{k} {t[k]['median_ms']:.3f} ms x{t[k]['ratio']:.2f}"
+                                                                        for k in peers))
     if variants:
-        line = ", ".join(f"{k} x{v['ratio']:.2f}" for k, v in t.items() if k.startswith(("baked", "whole_frame_")))
+        line = ", ".join(f"{k} x{v['ratio']:.2f}" for k, v in t.items()
+                         if k.startswith(("baked", "whole_frame_", "compiled_object", "decoder_pruned")))
         progress(f"  variants vs whole frame: {line}")
 
     whole = t["whole_frame"]
     best_name, best = "whole_frame", whole
     for name, v in t.items():
-        if name.startswith("baked_params") and not name.endswith(("float16", "bfloat16")) \
+        if name.startswith(("baked_params", "compiled_object")) and not name.endswith(("float16", "bfloat16")) \
                 and v["median_ms"] < best["median_ms"]:
             best_name, best = name, v
     step = target(whole["median_ms"], TARGETS["step_ms"], "lower", "ms")
@@ -114,6 +154,18 @@ def bench_inference(params: dict, *, rounds: int = 30, avatars=(1, 16, 256), fra
                                           "cpu_ms": best["cpu_ms"], "met": bool(best["median_ms"] <= TARGETS["step_ms"])},
                  "paper_gtx1080_ms": PAPER_MS})
     out["step_ms"] = step
+    for name, keys in (("onnx", ("onnx_1_thread", "onnx_2_threads")), ("torch", ("torch_eager",))):
+        got = [k for k in keys if k in t]
+        out[name] = {"step_ms": t[got[0]]["median_ms"] if got else None,
+                     "status": "measured" if got else peer_skipped.get(name, "skipped"),
+                     **{k: {"ms": t[k]["median_ms"], "min_ms": t[k]["min_ms"], "ratio_to_jsoft": t[k]["ratio"],
+                            "ratio_to_best_jsoft": t[k]["ratio"] / t[best_name]["ratio"]} for k in got}}
+    if variants:
+        out["pruning"] = {"fraction_of_vertices": pruned_fraction, "max_offset_difference_mm": pruned_mm,
+                          "decoder_ms": t["decoder_pruned"]["median_ms"],
+                          "unpruned_decoder_ms": t["decoder_baked"]["median_ms"],
+                          "ratio": t["decoder_pruned"]["ratio"] / t["decoder_baked"]["ratio"],
+                          "tol_m": 1e-7, "note": "columns whose folded weights (bias row aside) are below tol"}
     out["timings"] = t
     out["compile_s"] = {"pose_encoder": enc_s, "regressor": reg_s, "decoder": dec_s, "jsoft_step": api_s,
                         "whole_frame": frame_s}
@@ -167,7 +219,10 @@ def bench_inference(params: dict, *, rounds: int = 30, avatars=(1, 16, 256), fra
     # What the compiled frame reads per call: jit drops unused arguments, so XLA's argument buffers are the
     # weights the frame uses (pose encoder, regressor, decoder), the carry and the frame's inputs.
     frame_mb = frame_xla.get("argument_mb", float("nan"))
+    bandwidth = memory_bandwidth_gb_per_s()
     out["limits"] = {
+        "memory_gb_per_s": bandwidth,
+        "frame_weights_ms_at_memory_bandwidth": frame_mb / bandwidth["median"],
         "dispatch_floor_ms": t["empty_call"]["median_ms"],
         "param_tree_argument_ms": t["param_tree_call"]["median_ms"] - t["empty_call"]["median_ms"],
         "param_leaves": len(jax.tree_util.tree_leaves(params)),
@@ -192,6 +247,8 @@ def bench_inference(params: dict, *, rounds: int = 30, avatars=(1, 16, 256), fra
                      "xla": {"pose_encoder": enc_xla, "regressor": reg_xla, "decoder": dec_xla, "jsoft_step": step_xla,
                              "whole_frame": frame_xla, **{f"apply_{k}": v for k, v in apply_xla.items()}}}
     lim = out["limits"]
+    progress(f"  memory bandwidth {bandwidth['median']:.1f} GB/s (best {bandwidth['best']:.1f}): the frame's "
+             f"{frame_mb:.1f} MB of weights take {lim['frame_weights_ms_at_memory_bandwidth']:.3f} ms from memory")
     progress(f"  limits: empty call {lim['dispatch_floor_ms'] * 1e3:.0f} us, param tree +"
              f"{lim['param_tree_argument_ms'] * 1e3:.0f} us; frame reads {frame_mb:.1f} MB of weights "
              f"({lim['frame_weights']['gb_per_s']:.1f} GB/s); decoder matvec {lim['decoder_matvec']['gb_per_s']:.1f} GB/s; "

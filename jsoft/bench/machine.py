@@ -97,3 +97,19 @@ def machine_info() -> dict:
         "devices": [str(d) for d in jax.devices()], "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "transparent_hugepages": thp, "load_average_1min": load_average(),
     }
+
+
+def memory_bandwidth_gb_per_s(mb: int = 128, repeats: int = 5) -> dict:
+    """Measured main-memory bandwidth: the best and median of `repeats` copies of an `mb` MB float32 array
+    (bytes read + written per second), far larger than the last-level cache so DRAM is what is timed."""
+    import time
+
+    src = np.ones(mb * 2**20 // 4, np.float32)
+    dst = np.empty_like(src)
+    times = []
+    for _ in range(repeats + 1):
+        t0 = time.perf_counter()
+        np.copyto(dst, src)
+        times.append(time.perf_counter() - t0)
+    rates = 2 * src.nbytes / np.asarray(times[1:]) / 1e9
+    return {"best": float(rates.max()), "median": float(np.median(rates)), "mb": mb}

@@ -46,7 +46,24 @@ def markdown_table(results: dict) -> str:
         if b and b["name"] != "whole_frame":
             row(f"&nbsp;&nbsp;best float32 variant: {b['name']}, ms", _fmt(b["ms"]), f"<= {s['target']}",
                 "yes" if b["met"] else "**no**", f"min {_fmt(b['min_ms'])}, CPU time {_fmt(b['cpu_ms'])}")
-        for name in ("baked_params", "baked_params_donated_carry", "whole_frame_async", "whole_frame_unfolded",
+        for key, label in (("onnx", "onnxruntime"), ("torch", "PyTorch-eager twin")):
+            peer = inf.get(key) or {}
+            runs = {k: v for k, v in peer.items() if isinstance(v, dict)}
+            if runs:
+                row(f"&nbsp;&nbsp;same frame in {label}: " + " / ".join(k.replace("_", " ") for k in runs) + ", ms",
+                    " / ".join(_fmt(v["ms"]) for v in runs.values()), "-", "-",
+                    "x" + " / x".join(f"{v['ratio_to_jsoft']:.2f}" for v in runs.values()) + " of jsoft's whole frame, x"
+                    + " / x".join(f"{v['ratio_to_best_jsoft']:.2f}" for v in runs.values()) + " of its best float32 "
+                    "variant, same rounds")
+            elif peer:
+                row(f"&nbsp;&nbsp;same frame in {label}", "-", "-", "-", peer.get("status", "skipped"))
+        pr = inf.get("pruning")
+        if pr:
+            row("&nbsp;&nbsp;decoder with never-moving vertices pruned, ms", _fmt(pr["decoder_ms"]), "-", "-",
+                f"{100 * pr['fraction_of_vertices']:.1f}% of vertices pruned, max offset change "
+                f"{_fmt(pr['max_offset_difference_mm'])} mm; unpruned (weights baked alike) "
+                f"{_fmt(pr['unpruned_decoder_ms'])} ms, x{pr['ratio']:.2f}")
+        for name in ("compiled_object", "baked_params", "baked_params_donated_carry", "whole_frame_async", "whole_frame_unfolded",
                      "baked_params_bfloat16", "baked_params_float16", "decoder_unfolded", "decoder_bfloat16",
                      "decoder_float16"):
             v = t.get(name)
@@ -71,8 +88,11 @@ def markdown_table(results: dict) -> str:
             fw, mv, db, lg = lim["frame_weights"], lim["decoder_matvec"], lim["decoder_batched"], lim["large_call"]
             row("limit: empty jitted call / passing the param tree, ms", f"{_fmt(lim['dispatch_floor_ms'])} / "
                 f"{_fmt(lim['param_tree_argument_ms'])}", "-", "-", f"{lim['param_leaves']} param leaves")
+            bw = lim.get("memory_gb_per_s") or {}
             row("limit: weights read per one-avatar frame", f"{_fmt(fw['mb'])} MB", "-", "-",
-                f"{_fmt(fw['gb_per_s'])} GB/s at the median, {_fmt(fw['gb_per_s_best'])} at the best frame")
+                f"{_fmt(fw['gb_per_s'])} GB/s at the median, {_fmt(fw['gb_per_s_best'])} at the best frame; memory "
+                f"copy {_fmt(bw.get('median'))} GB/s (best {_fmt(bw.get('best'))}): "
+                f"{_fmt(lim.get('frame_weights_ms_at_memory_bandwidth'))} ms per frame from memory")
             row(f"limit: decoder last layer for one frame ({mv['shape'][0]} x {mv['shape'][1]})", f"{_fmt(mv['ms'])} ms",
                 "-", "-", f"{_fmt(mv['gb_per_s'])} GB/s ({_fmt(mv['gb_per_s_best'])} best), "
                 f"{_fmt(mv['gflop_per_s'])} GFLOP/s")
