@@ -14,6 +14,7 @@ from jsoft.motion import (
     amass_files,
     load_amass,
     load_amass_folder,
+    load_for_body,
     to_family,
     to_smpl24,
     z_up_to_y_up,
@@ -131,6 +132,9 @@ def test_load_amass_pivot_choices(tmp_path):
     # A body of another shape space, or not of the SMPL family, is refused (never a silent mix of betas).
     with pytest.raises(InputError, match="cannot take its pelvis from a non-SMPL body"):
         load_amass(path, body=toy_body())
+    # load_for_body picks the exact pivot where there is one, the approximate one elsewhere.
+    assert load_for_body(path, body).meta["pivot"].startswith("J0 of the given body")
+    assert "approximate" in load_for_body(path, toy_body()).meta["pivot"]
 
 
 def test_folder_skips_shape_npz_and_errors_are_one_line(tmp_path):

@@ -217,6 +217,12 @@ def test_amass_poses_drive_the_cmu_rig_body(body):
     assert np.dot(d_body, d_smpl) / np.linalg.norm(d_body) / np.linalg.norm(d_smpl) > 0.9999
     low = sole_heights(body, np.zeros(body.num_betas, np.float32), aa_to_matrix(r.theta), r.trans)
     assert abs(np.percentile(low, 5)) < 0.01
+    # An SMPL+H source body with those same rest joints gives the same result; an SMPL-X body is refused.
+    exact = retarget(seq, body, source_body=smpl_like_body("smplh"))
+    np.testing.assert_allclose(exact.theta, r.theta, atol=1e-5)
+    assert exact.meta["source_rest"].startswith("joints of the given source body")
+    with pytest.raises(InputError, match="shape space"):
+        retarget(seq, body, source_body=smpl_like_body("smplx"))
     # Travel: 1.5 m forward, scaled by leg length.
     assert r.trans[-1, 2] - r.trans[0, 2] == pytest.approx(1.5 * r.meta["scale"], rel=1e-4)
 

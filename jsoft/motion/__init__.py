@@ -34,7 +34,7 @@ from jsoft.motion.resample import (
     resample,
     resample_times,
 )
-from jsoft.motion.read import load, read_motion
+from jsoft.motion.read import load, load_for_body, read_motion
 from jsoft.motion.retarget import Retargeted, is_synthetic_tpose, retarget, retarget_bvh, retarget_smpl
 from jsoft.motion.sources import (
     BVH_SUFFIXES,
@@ -56,5 +56,5 @@ __all__ = [
     "resample", "resample_times", "interpolate", "lowpass", "lowpass_rotations", "mirror", "mirror_joint_map",
     "to_smpl24", "to_family", "body_family", "z_up_to_y_up", "CMU_UNIT", "PELVIS_APPROX", "PIPELINE_FPS",
     "FAMILY_JOINTS", "FPS_CORRECTIONS", "SHIPPED_CLIPS", "BVH_SUFFIXES", "CLIP_SUFFIXES", "clip_name", "clip_files",
-    "clips_folder", "find_clip", "is_bvh", "is_shape_only", "motion_files", "read_motion",
+    "clips_folder", "find_clip", "is_bvh", "is_shape_only", "motion_files", "read_motion", "load_for_body",
 ]

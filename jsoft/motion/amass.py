@@ -167,10 +167,10 @@ def _family(path, data) -> tuple[str, str]:
             raise InputError(path, f"surface_model_type {stored!r}", "an SMPL, SMPL+H or SMPL-X sequence")
         return family, "surface_model_type"
     if "poses" in data:
-        width = int(data["poses"].shape[-1]) if data["poses"].ndim == 2 else -1
-        if width not in POSE_WIDTHS:
-            raise InputError(path, f"poses has {width} columns", "156 (SMPL+H), 165 (SMPL-X) or 72 (SMPL)")
-        return POSE_WIDTHS[width], "width of poses"
+        shape = data["poses"].shape
+        if len(shape) != 2 or shape[1] not in POSE_WIDTHS:
+            raise InputError(path, f"poses has shape {shape}", "(T, 156) SMPL+H, (T, 165) SMPL-X or (T, 72) SMPL")
+        return POSE_WIDTHS[shape[1]], "width of poses"
     if "pose_jaw" in data or "pose_eye" in data:
         return "smplx", "split pose keys"
     hand = data["pose_hand"].shape[-1] if "pose_hand" in data else 90
@@ -270,12 +270,17 @@ def _pivot(path, family: str, betas: np.ndarray, body, pelvis) -> tuple[np.ndarr
                          f"{'an ' + FAMILY_NAMES[theirs] if theirs else 'a non-SMPL'} body "
                          f"({body.info.get('name', body.num_joints)}): its betas are in {FAMILY_NAMES[family]}'s shape space",
                          f"body= an {FAMILY_NAMES[family]} model, or pelvis=, or neither (an approximate pelvis)")
+    return joints_at(body, betas)[0], "J0 of the given body at the sequence's betas"
+
+
+def joints_at(body, betas) -> np.ndarray:
+    """(K, 3) float64 rest joints of `body` at a sequence's betas (cut or zero-padded to the body's count)."""
     from jsoft.body.lbs import joints
 
-    b = np.zeros(body.num_betas)
+    b = np.zeros(body.num_betas, np.float32)
     n = min(len(betas), body.num_betas)
-    b[:n] = betas[:n]
-    return np.asarray(joints(body, b.astype(np.float32))[0], np.float64), "J0 of the given body at the sequence's betas"
+    b[:n] = np.asarray(betas)[:n]
+    return np.asarray(joints(body, b), np.float64)
 
 
 def load_amass(path: str | os.PathLike, body=None, pelvis=None, fps: float | None = None, z_up: bool = True) -> SMPLMotion:

@@ -2,6 +2,7 @@
 
     clip = load("09_10.bvh.gz")                             # BVHMotion (or SMPLMotion for an AMASS .npz)
     theta, trans = read_motion(find_clip("09_10"), body)    # (T, K, 3), (T, 3) on body's rig at 60 fps
+    r = retarget(load_for_body("01_01_poses.npz", body), body, beta)   # the same, before resampling
 """
 from __future__ import annotations
 
@@ -27,6 +28,17 @@ def load(path, **kwargs):
     raise InputError(path, f"unknown motion file type {Path(path).suffix.lower()!r}", ".bvh, .bvh.gz or an AMASS .npz")
 
 
+def load_for_body(path, body):
+    """A BVH or AMASS file read for playing on `body` (then `retarget(motion, body, beta)`): an AMASS
+    sequence takes its pelvis pivot from the body when they share a shape space (an SMPL / SMPL+H body
+    for an SMPL+H sequence), else the approximate pelvis (any other body: retargeting needs only the
+    posed pelvis, and is exact up to a constant shift of a few cm along the floor)."""
+    if is_bvh(path):
+        return load_bvh(path)
+    seq = load_amass(path)
+    return load_amass(path, body=body) if compatible_shapes(seq.family, body_family(body)) else seq
+
+
 def read_motion(path, body, beta=None, fps: float = PIPELINE_FPS, max_frames: int | None = None):
     """theta (T, K, 3), trans (T, 3) metres at `fps` on `body`'s rig, from a motion file.
 
@@ -44,10 +56,7 @@ def read_motion(path, body, beta=None, fps: float = PIPELINE_FPS, max_frames: in
         if {"theta", "trans", "fps"} <= set(arrays):
             theta, trans, src_fps = arrays["theta"], arrays["trans"], float(arrays["fps"])
         else:
-            seq = load_amass(path)
-            if compatible_shapes(seq.family, body_family(body)):  # the body's own J0 is the exact pivot
-                seq = load_amass(path, body=body)
-            theta, trans, src_fps = retarget(seq, body, beta)
+            theta, trans, src_fps = retarget(load_for_body(path, body), body, beta)
     else:
         raise InputError(path, f"unknown motion format {path.suffix!r}", "a BVH file (.bvh, .bvh.gz) or an AMASS .npz")
     theta = np.asarray(theta, np.float32)

@@ -45,7 +45,16 @@ import numpy as np
 from jsoft.body import hostmath
 from jsoft.errors import InputError
 from jsoft.motion._batch import aa_to_matrix, matrix_to_aa
-from jsoft.motion.amass import FAMILY_JOINTS, FAMILY_NAMES, SMPLMotion, body_family, family_parents, to_family
+from jsoft.motion.amass import (
+    FAMILY_JOINTS,
+    FAMILY_NAMES,
+    SMPLMotion,
+    body_family,
+    compatible_shapes,
+    family_parents,
+    joints_at,
+    to_family,
+)
 from jsoft.motion.bvh import BVHMotion, global_transforms
 
 # Other spellings of the same joints (MakeHuman's cmu_mb rig vs the CMU BVH files).
@@ -154,14 +163,10 @@ def retarget_smpl(motion: SMPLMotion, body, beta=None, *, source_body=None, hand
     k = len(SMPL_REST_APPROX)  # the 22 body joints every family shares (same names and parents)
     parents = family_parents("smpl")[:k]
     if source_body is not None:
-        from jsoft.body.lbs import joints as body_joints
-
-        if body_family(source_body) is None:
-            raise InputError(motion.path, "source_body is not an SMPL-family body", "an SMPL, SMPL+H or SMPL-X body")
-        b = np.zeros(source_body.num_betas, np.float32)
-        n = min(len(motion.betas), len(b))
-        b[:n] = motion.betas[:n]
-        rest = np.asarray(body_joints(source_body, b), np.float64)[:k]
+        if not compatible_shapes(motion.family, body_family(source_body)):
+            raise InputError(motion.path, f"source_body is not a body of the {FAMILY_NAMES[motion.family]} sequence's shape space",
+                             f"an {FAMILY_NAMES[motion.family]} body (SMPL and SMPL+H share shapes)")
+        rest = joints_at(source_body, motion.betas)[:k]
         meta["source_rest"] = "joints of the given source body at the sequence's betas"
     else:
         rest = SMPL_REST_APPROX
