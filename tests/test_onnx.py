@@ -98,3 +98,20 @@ def test_graph_translates_the_primitives_it_meets():
         None, {"y": y, "x": x, "a": a, "b": b})
     for g, w in zip(got, fn(y, x, a, b)):
         np.testing.assert_allclose(g, np.asarray(w), atol=1e-5)
+
+
+def test_export_stage_writes_onnx(tmp_path):
+    from test_export import write_clip, write_run
+
+    from experiments.run import main
+    from jsoft.body.toy import toy_body
+
+    run = write_run(tmp_path / "run")
+    clip = write_clip(tmp_path / "walk.npz", toy_body(), frames=8)
+    out = tmp_path / "out"
+    assert main(["export", "--run", str(run), "--motion", str(clip), "--out", str(out), "--formats", "onnx"]) == 0
+    files = json.loads((out / "export.json").read_text())["files"]
+    assert set(files) == {"onnx"}
+    meta = json.loads((out / files["onnx"]["metadata"]).read_text())
+    assert meta["joint_names"] == list(toy_body().joint_names)
+    onnx.checker.check_model(onnx.load(str(out / files["onnx"]["file"])))
