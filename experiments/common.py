@@ -146,16 +146,18 @@ def training_records(run: Path, cfg: dict, body, k: int = 0) -> list[dict]:
 
 
 def train_regressor_variant(run: Path, cfg: dict, body, overrides: dict | None = None, out_dir: Path | None = None,
-                            force: bool = False, records=None, redo_transfer: bool | None = None, k: int = 0) -> dict:
+                            force: bool = False, records=None, redo_transfer: bool | None = None, k: int = 0,
+                            curves: bool = False) -> dict:
     """Train one regressor variant (the full model, or an ablation via overrides of the regress settings) of
     seed k (its autoencoder, `seed_dir`, and its random seed, `seed_of`) on the run's training fits and write
     its regressor.msgpack and model.msgpack; returns the stage report ({} on every process but the main one).
 
     force retrains from scratch; the transferred sequences are redone too unless redo_transfer is False
-    (variants of one eval run share them, and the records of their seed: `training_records`)."""
+    (variants of one eval run share them, and the records of their seed: `training_records`). curves: record
+    train and validation vertex error vs step (`jsoft.transfer.curve_validation`) in the report's "curves"."""
     from jsoft import api, distributed
     from jsoft.data.sequences import with_gamma
-    from jsoft.transfer import assemble, cached_transfer, train_regressor
+    from jsoft.transfer import assemble, cached_transfer, curve_validation, train_regressor
 
     rcfg = dict(cfg["regress"], **(overrides or {}))
     out_dir = Path(out_dir or run)
@@ -171,10 +173,19 @@ def train_regressor_variant(run: Path, cfg: dict, body, overrides: dict | None =
         folder = seed_dir(run, k) / "logs" / f"transfer{'' if rcfg['mirror'] else '_nomirror'}"
         extra = cached_transfer(records, rcfg, seed_of(cfg, k), folder,
                                 resume=not (force if redo_transfer is None else redo_transfer)) if rcfg["transfer"] else []
+    validate, zero = None, None
+    if curves:
+        from jsoft.data.sequences import sequence_records
+        from jsoft.data.store import read_splits
+
+        val = sequence_records(run, read_splits(run)["sequences"]["validation"], body, soft_params, pose_params, False)
+        parts = {"train": with_gamma([r for r in records if not r["mirror"]], rcfg["raw_theta"]),
+                 "validation": with_gamma(val, rcfg["raw_theta"])}
+        validate, zero = curve_validation(soft_params, parts, rcfg)
     with Timer() as t_train:
         params, history = train_regressor(with_gamma(records + extra, rcfg["raw_theta"]), rcfg, seed_of(cfg, k),
                                           out_dir / "logs" / "regress_ckpt", resume=not force,
-                                          mesh=distributed.mesh_from_config(cfg))
+                                          mesh=distributed.mesh_from_config(cfg), validate=validate)
     if not distributed.is_main():  # every process trained the same replicated params; one writes them
         return {}
     api.save(out_dir / "regressor.msgpack", params, {"format": "jsoft-regressor-1", "config": rcfg})
@@ -183,7 +194,17 @@ def train_regressor_variant(run: Path, cfg: dict, body, overrides: dict | None =
             "soft_ae": soft_meta.get("config"), "regress": rcfg, "body": body.info.get("name"),
             "num_betas": body.num_betas, "num_vertices": body.num_vertices, "seed": seed_of(cfg, k)}
     api.save(out_dir / "model.msgpack", model, meta)
-    return {"train_s": t_train.s, "transfer_s": t_transfer.s, "prepare_s": t_prep.s,
-            "sequences": len(records), "transferred_sequences": len(extra),
-            "steps_per_s": history.get("steps_per_s"),
-            "final_loss": float(history["loss"][-1]) if history["loss"] else None}
+    report = {"train_s": t_train.s, "transfer_s": t_transfer.s, "prepare_s": t_prep.s,
+              "sequences": len(records), "transferred_sequences": len(extra),
+              "steps_per_s": history.get("steps_per_s"),
+              "final_loss": float(history["loss"][-1]) if history["loss"] else None}
+    if curves and "validation" in (zero or {}):
+        report["curves"] = {"regressor": curve_of(history, zero["validation"])}
+    return report
+
+
+def curve_of(history: dict, floor: float | None) -> dict:
+    """A convergence curve from a training history's validation records ("train_mm", "validation_mm")."""
+    val = history.get("val", [])
+    return {"step": [v["step"] for v in val], "train_mm": [v["train_mm"] for v in val],
+            "validation_mm": [v["validation_mm"] for v in val], "floor_mm": floor}

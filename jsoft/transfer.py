@@ -27,15 +27,51 @@ TRANSFER_SETTINGS = ("hidden", "window", "warmup", "stride", "learning_rate", "c
 _CACHED = ("gamma_bar", "gamma_raw", "beta", "z", "mask")
 
 
-def train_regressor(records, settings: dict, seed: int, ckpt_dir: Path | None, epochs: int | None = None,
-                    desc: str = "regress", resume: bool = True, mesh=None, batch_size: int | None = None):
-    """Fit one regressor on records (with "gamma"); returns (params, history)."""
-    from jsoft.models import regressor
-    from jsoft.train import TrainConfig, fit
-
+def _windows(records, settings: dict) -> dict:
     data = windows(records, settings["window"], settings["warmup"], settings["stride"])
     if settings["betas"]:
         data["beta"] = data["beta"][:, : settings["betas"]]
+    return data
+
+
+def curve_validation(soft_params, parts: dict, settings: dict, max_windows: int = 8):
+    """validate(params) -> {"<part>_mm"}: mean vertex error (mm) of the decoded codes against the
+    autoencoder's decoding of the fit's codes, over up to max_windows windows of each part's records (with
+    "gamma"); and the same error of zero offsets per part (the line a curve must get below)."""
+    from jsoft.models import regressor, soft_ae
+
+    data = {k: {a: v[:max_windows] for a, v in _windows(r, settings).items()} for k, r in parts.items() if r}
+    decode = jax.jit(lambda z: soft_ae.decode(soft_params, z))
+    truth = {k: [np.asarray(decode(jnp.asarray(z))) for z in d["z"]] for k, d in data.items()}
+
+    def err(k, offsets_of):
+        m = data[k]["mask"]
+        e = [np.linalg.norm(offsets_of(i) - truth[k][i], axis=-1).mean(-1) for i in range(len(m))]
+        return float(1000.0 * (np.stack(e) * m).sum() / max(m.sum(), 1.0))
+
+    def validate(params):
+        z, _ = jax.jit(regressor.apply)(params, jnp.asarray(np.concatenate([d["gamma"] for d in data.values()])),
+                                        jnp.asarray(np.concatenate([d["beta"] for d in data.values()])))
+        out, start = {}, 0
+        for k, d in data.items():
+            zk = z[start:start + len(d["z"])]
+            out[f"{k}_mm"] = err(k, lambda i, zk=zk: np.asarray(decode(zk[i])))
+            start += len(d["z"])
+        return out
+
+    zero = {k: err(k, lambda i, k=k: np.zeros_like(truth[k][i])) for k in data}
+    return validate, zero
+
+
+def train_regressor(records, settings: dict, seed: int, ckpt_dir: Path | None, epochs: int | None = None,
+                    desc: str = "regress", resume: bool = True, mesh=None, batch_size: int | None = None,
+                    validate=None):
+    """Fit one regressor on records (with "gamma"); returns (params, history). validate(params) -> dict
+    (`curve_validation`) is recorded in history["val"] about 16 times."""
+    from jsoft.models import regressor
+    from jsoft.train import TrainConfig, fit
+
+    data = _windows(records, settings)
     config = regressor.RegressorConfig(hidden=settings["hidden"], ar_order=settings["ar_order"])
     key = jax.random.key(seed)
     # Normalisation statistics from valid frames only (padding would pull the means to zero).
@@ -43,11 +79,14 @@ def train_regressor(records, settings: dict, seed: int, ckpt_dir: Path | None, e
     params = regressor.init(key, config, data["gamma"][valid][None], data["beta"], data["z"][valid][None])
     if config.ar_order:
         params, _ = regressor.init_autoregression(params, data)
-    tc = TrainConfig(epochs=epochs or settings["epochs"],
-                     batch_size=min(batch_size or settings["batch_size"], len(data["gamma"])),
+    batch = min(batch_size or settings["batch_size"], len(data["gamma"]))
+    steps = (epochs or settings["epochs"]) * (len(data["gamma"]) // batch)
+    tc = TrainConfig(epochs=epochs or settings["epochs"], batch_size=batch,
                      learning_rate=settings["learning_rate"], clip_norm=settings["clip_norm"], seed=seed,
-                     schedule="cosine", final_lr_scale=0.1, checkpoint_every=500)
-    return fit(regressor.loss, params, data, tc, ckpt_dir=ckpt_dir, resume=resume, desc=desc, mesh=mesh)
+                     schedule="cosine", final_lr_scale=0.1, checkpoint_every=500,
+                     validate_every=max(steps // 16, 1) if validate else 0)
+    return fit(regressor.loss, params, data, tc, ckpt_dir=ckpt_dir, resume=resume, desc=desc, mesh=mesh,
+               validate=validate)
 
 
 def predict_codes(params, gamma, beta) -> np.ndarray:

@@ -47,7 +47,8 @@ def test_stages_write_models_and_metrics(trained):
     assert np.isfinite(metrics["regress"]["validation"]["offsets_mm"])
     curve = metrics["ae"]["curves"]["AE 4"]  # convergence: train and validation error per step, PCA floor
     assert len(curve["step"]) >= 2 and len(curve["validation_mm"]) == len(curve["step"]) and curve["floor_mm"] > 0
-    assert (run / "figures" / "ae_curves.png").exists()
+    reg = metrics["regress"]["curves"]["regressor"]
+    assert len(reg["step"]) >= 2 and reg["floor_mm"] > 0 and np.isfinite(reg["validation_mm"]).all()
 
 
 def test_sweep_scores_variants_on_validation(trained, capsys):

@@ -153,39 +153,6 @@ def figure(table, path) -> None:
     plt.close(fig)
 
 
-def curve_figure(curves: dict, path, title: str, floor_label: str) -> None:
-    """Train and validation error vs step per model (curves {label: {"step", "train_mm", "validation_mm",
-    "floor_mm"}}), the floor (e.g. PCA of the same size) dashed."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6.5, 3.6))
-    for i, (label, c) in enumerate(curves.items()):
-        color = f"C{i}"
-        ax.plot(c["step"], c["train_mm"], "-", color=color, alpha=0.6, label=f"{label} train")
-        ax.plot(c["step"], c["validation_mm"], "o-", ms=3, color=color, label=f"{label} validation")
-        if c.get("floor_mm") is not None:
-            ax.axhline(c["floor_mm"], color=color, linestyle="--", lw=1, label=f"{label} {floor_label}")
-    ax.set_xlabel("training step")
-    ax.set_ylabel("mean vertex error (mm)")
-    ax.set_title(title, fontsize=9)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=6, ncol=2)
-    fig.tight_layout()
-    from jsoft.viz.render import save_figure
-
-    save_figure(path, fig, dpi=120)
-    plt.close(fig)
-
-
-def _curve(history, floor) -> dict:
-    val = history.get("val", [])
-    return {"step": [v["step"] for v in val], "train_mm": [v["train_mm"] for v in val],
-            "validation_mm": [v["validation_mm"] for v in val], "floor_mm": floor}
-
-
 def run(args: argparse.Namespace) -> int:
     from experiments.common import Timer, load_body, require, seed_dir, setup
     from jsoft.data.store import read_splits
@@ -251,7 +218,7 @@ def _extra_seeds(args, cfg, run_dir, faces, deltas, subj, rests, done: bool) -> 
 
 def _compare(args, cfg, run_dir, body, faces, splits, deltas, subj, rests, tests, curves_data, load_s) -> None:
     """Table 1: each size's autoencoder against PCA on the test groups; the pipeline's size to soft_ae.msgpack."""
-    from experiments.common import Timer, update_metrics
+    from experiments.common import Timer, curve_of, update_metrics
     from jsoft import api, distributed
     from jsoft.models import pca as pca_lib
     from jsoft.models import soft_ae
@@ -276,7 +243,7 @@ def _compare(args, cfg, run_dir, body, faces, splits, deltas, subj, rests, tests
                                                distributed.mesh_from_config(cfg), curves_data)
         if curves_data:
             vd, vs, vr = curves_data["validation"]
-            curves[f"AE {latent}"] = _curve(history, errors(rec_pca, vd, vr, vs, faces)["mm"])
+            curves[f"AE {latent}"] = curve_of(history, errors(rec_pca, vd, vr, vs, faces)["mm"])
         rec_ae = lambda d, p=params: soft_ae.reconstruct(p, d)  # noqa: E731
         row_ae = {"method": "ae", "dim": latent}
         for split, (d, s, r) in tests.items():
@@ -298,8 +265,6 @@ def _compare(args, cfg, run_dir, body, faces, splits, deltas, subj, rests, tests
     (run_dir / "figures").mkdir(exist_ok=True)
     if tests:
         figure(table, run_dir / "figures" / "ae_vs_pca.png")
-    if curves:
-        curve_figure(curves, run_dir / "figures" / "ae_curves.png", "soft-tissue autoencoders (seed 0)", "PCA, validation")
     beats = all(
         r_ae[k] < r_pca[k] for r_pca, r_ae in zip(table[::2], table[1::2]) for k in r_pca if k.endswith("_mm"))
     update_metrics(run_dir, "ae", {"table": table, "latent": a["latent"], "ae_beats_pca_everywhere": beats,

@@ -106,6 +106,32 @@ def plot_speed(curves: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def curve_figure(curves: dict, path: Path, title: str, floor_label: str) -> None:
+    """Train and validation error vs step per model (curves {label: {"step", "train_mm", "validation_mm",
+    "floor_mm"}}), the floor line (PCA of the same size; zero offsets) dashed."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 3.6))
+    for i, (label, c) in enumerate(curves.items()):
+        ax.plot(c["step"], c["train_mm"], "-", color=f"C{i}", alpha=0.6, label=f"{label} train")
+        ax.plot(c["step"], c["validation_mm"], "o-", ms=3, color=f"C{i}", label=f"{label} validation")
+        if c.get("floor_mm") is not None:
+            ax.axhline(c["floor_mm"], color=f"C{i}", linestyle="--", lw=1, label=f"{label} {floor_label}")
+    ax.set_xlabel("training step")
+    ax.set_ylabel("mean vertex error (mm)")
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=6, ncol=2)
+    fig.tight_layout()
+    from jsoft.viz.render import save_figure
+
+    save_figure(path, fig, dpi=120)
+    plt.close(fig)
+
+
 def render_clips(model_params, body, clips, frames: int, gif_frames: int, out: Path, mocap=None) -> dict:
     """Figure-8 style frames (new motion, new subject) and a GIF of a heavy and a thin body running."""
     from jsoft import api, motion
@@ -236,9 +262,17 @@ def write_report(run: Path, metrics: dict, renders: dict, claims: list[str]) -> 
         lines += [""]
     curves = [f for f in ("ae_curves.png", "regress_curves.png") if (run / "figures" / f).exists()]
     if curves:
-        lines += ["## Training convergence", "", "Train and validation vertex error against the training step; dashed: "
-                  "the PCA subspace of the same size (autoencoders) and the autoencoder's reconstruction floor "
-                  "(regressor).", ""] + [f"![{f}](figures/{f})" for f in curves] + [""]
+        lines += ["## Training convergence", "", "Train and validation vertex error against the training step (seed 0). "
+                  "Autoencoders: reconstruction error of the fitted offsets, dashed the PCA subspace of the same size "
+                  "on validation. Regressor: error of its decoded codes against the autoencoder's decoding of the "
+                  "fit's codes, dashed zero offsets on validation.", ""] + [f"![{f}](figures/{f})" for f in curves] + [""]
+        for label, c in {**metrics.get("ae", {}).get("curves", {}), **metrics.get("regress", {}).get("curves", {})}.items():
+            if len(c["validation_mm"]) >= 2:
+                best = int(np.argmin(c["validation_mm"]))
+                lines += [f"- {label}: validation {c['validation_mm'][-1]:.2f} mm at the last step {c['step'][-1]}, "
+                          f"best {c['validation_mm'][best]:.2f} mm at step {c['step'][best]}"
+                          + (f" (floor line {c['floor_mm']:.2f} mm)" if c.get("floor_mm") is not None else "")]
+        lines += [""]
     if "ae" in metrics:
         lines += ["## Soft-tissue subspace: autoencoder vs PCA (Table 1)", "",
                   _table(metrics["ae"]["table"], ["method", "dim"] + [k for k in metrics["ae"]["table"][0] if k.endswith("_mm")]),
@@ -375,6 +409,11 @@ def run(args: argparse.Namespace) -> int:
     (run_dir / "figures").mkdir(exist_ok=True)
     (run_dir / "renders").mkdir(exist_ok=True)
     plot_speed(curves, run_dir / "figures" / "speed_vs_beta1.png")
+    before = read_metrics(run_dir)
+    for stage, name, title, floor in (("ae", "ae_curves.png", "soft-tissue autoencoders", "PCA, validation"),
+                                      ("regress", "regress_curves.png", "regressor (this run's model)", "zero offsets")):
+        if before.get(stage, {}).get("curves"):
+            curve_figure(before[stage]["curves"], run_dir / "figures" / name, title, floor)
     with Timer() as t:
         renders = render_clips(full, body, e["render_clips"], e["render_frames"], e["gif_frames"], run_dir / "renders",
                                cfg["data"]["mocap"])

@@ -65,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"regress: {run_dir / 'model.msgpack'} exists (use --force to retrain)")
         return 0
     body = load_body(cfg)
-    report = train_regressor_variant(run_dir, cfg, body, force=args.force)
+    report = train_regressor_variant(run_dir, cfg, body, force=args.force, curves=True)
     if not report:  # not the main process
         return 0
     # Scored on validation, never on test: test numbers are the eval stage's, once the choices are frozen.
