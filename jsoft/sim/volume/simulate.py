@@ -48,7 +48,8 @@ class VolumeConfig:
     InputError); mass_damping alpha 1/s, stiffness_damping beta s: Rayleigh; gamma, chebyshev: see
     `pd.Params`; gravity: the world-frame term about the rest-pose sag; burn_in: lead-in frames (the
     motion's point reflection about frame 0, as in the surface model) dropped from the output; chunk:
-    frames per compiled scan call; max_speed: |v| above this (m/s) or a non-finite value is a blow-up.
+    frames per compiled scan call; modulus_scale: multiplies mu = rho (4 h f)^2 (calibration: a one-layer
+    region is not the infinite shear layer of that formula); max_speed: |v| above this (m/s) or a non-finite value is a blow-up.
     """
 
     layers: int = 1
@@ -56,6 +57,7 @@ class VolumeConfig:
     iterations: int = 10
     fps: float = 60.0
     poisson: float = 0.45
+    modulus_scale: float = 1.0
     density: float = 1000.0
     min_thickness: float = 0.004
     fold: float = 0.5
@@ -171,7 +173,8 @@ def layout(flesh: tets.Flesh, soft, config: VolumeConfig, name: str, body=None, 
 
 def lame(flesh: tets.Flesh, params: TissueParams, lay: Layout, config: VolumeConfig):
     """Per kept tet (mu, lambda), Pa: mu = rho (4 h f)^2 averaged over the tet's simulated skin vertices."""
-    mu_v = config.density * (4.0 * flesh.thickness * np.asarray(params.freq, np.float64)) ** 2
+    f = np.asarray(params.freq, np.float64)
+    mu_v = config.modulus_scale * config.density * (4.0 * flesh.thickness * f) ** 2
     vs = flesh.vertex[flesh.tets[lay.keep]]  # (T, 4); a kept tet has at least one simulated vertex
     free = lay.free[vs]  # vertex i's skin node is node i
     mu = np.where(free, mu_v[vs], 0.0).sum(1) / free.sum(1)
