@@ -47,7 +47,9 @@ def run(sys, par, x, xk, steps, a_ext=None, v=None):
     x = jnp.asarray(x[..., None], jnp.float32)
     xk = jnp.asarray(xk[..., None], jnp.float32)
     v = jnp.zeros_like(x) if v is None else jnp.asarray(v[..., None], jnp.float32)
-    a = jnp.zeros_like(x) if a_ext is None else jnp.broadcast_to(jnp.asarray(a_ext, jnp.float32)[None, :, None], x.shape)
+    a = jnp.zeros_like(x)
+    if a_ext is not None:
+        a = jnp.broadcast_to(jnp.asarray(a_ext, jnp.float32)[None, :, None], x.shape)
     r = pd.start_rotation(pd.deformation(jnp.concatenate([x, xk])[sys.tets], sys.grad))
     for _ in range(steps):
         x, v, j, r = step(sys, par, x, v, xk, xk, jnp.zeros_like(x), a, r)

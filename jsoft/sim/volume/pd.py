@@ -37,7 +37,9 @@ class Params(NamedTuple):
     """Static solver settings (hashable). h: step, s; iterations: local/global passes per step; alpha
     (1/s), beta (s): Rayleigh coefficients; gamma: volume-projection exponent; chebyshev: spectral radius
     estimate rho for the acceleration (0 = off), started after `delay` plain iterations; polar: rotation
-    refinement steps per local step (warm-started, `extract_rotation`)."""
+    refinement steps per local step (warm-started, `extract_rotation`); average: the volume term uses det F
+    averaged over the tet's nodes (F-bar, no locking, but not a projection: it blew up on the default body,
+    docs/measurements/volume.md), else the tet's own det F."""
 
     h: float
     iterations: int = 10

@@ -45,11 +45,12 @@ class VolumeConfig:
     min_thickness: the flesh under stiff skin, m (kinematic there, but the tets keep the layer closed);
     fold: thickness <= fold x the local convex curvature radius; repair: at most this fraction of the soft
     vertices may be made kinematic because a tet under them is inverted or flat at rest (more is an
-    InputError); mass_damping alpha 1/s, stiffness_damping beta s: Rayleigh; gamma, chebyshev: see
-    `pd.Params`; gravity: the world-frame term about the rest-pose sag; burn_in: lead-in frames (the
+    InputError); mass_damping alpha 1/s, stiffness_damping beta s: Rayleigh; gamma, chebyshev, average:
+    see `pd.Params` (average = the F-bar volume term, which blew up on the default body: off); gravity: the world-frame term about the rest-pose sag; burn_in: lead-in frames (the
     motion's point reflection about frame 0, as in the surface model) dropped from the output; chunk:
     frames per compiled scan call; modulus_scale: multiplies mu = rho (4 h f)^2 (calibration: a one-layer
-    region is not the infinite shear layer of that formula); max_speed: |v| above this (m/s) or a non-finite value is a blow-up.
+    region is not the infinite shear layer of that formula); max_speed: |v| above this (m/s) or a
+    non-finite value is a blow-up.
     """
 
     layers: int = 1
@@ -391,7 +392,8 @@ class VolumeSimulator:
         for k0 in range(1, t_pad, c):
             state, (x, delta) = _run_chunk(cfg, shape, state, (jnp.asarray(G[k0:k0 + c]), jnp.asarray(t[k0:k0 + c])))
             bad = np.asarray(state.bad_frame)[:n_real]
-            bad = np.where(bad + 1 < np.asarray(lengths), bad, -1)  # a blow-up in the frozen padding is not the sequence's
+            # A blow-up in the frozen padding after a sequence is not that sequence's.
+            bad = np.where(bad + 1 < np.asarray(lengths), bad, -1)
             if (bad >= 0).any():
                 j = int(np.argmax(bad >= 0))
                 frame = int(bad[j]) + 1 - burn

@@ -64,7 +64,8 @@ def fold_radius(vertices, normals, faces) -> np.ndarray:
     f = np.asarray(faces)
     e = np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1), axis=0)
     d = vertices[e[:, 0]] - vertices[e[:, 1]]
-    kappa = np.einsum("ec,ec->e", normals[e[:, 0]] - normals[e[:, 1]], d) / np.maximum(np.einsum("ec,ec->e", d, d), 1e-18)
+    dn = normals[e[:, 0]] - normals[e[:, 1]]
+    kappa = np.einsum("ec,ec->e", dn, d) / np.maximum(np.einsum("ec,ec->e", d, d), 1e-18)
     k = np.zeros(len(vertices))
     np.maximum.at(k, e[:, 0], kappa)
     np.maximum.at(k, e[:, 1], kappa)
