@@ -9,9 +9,10 @@ by local / global alternation. Local: per tet the deformation gradient F = Ds Dm
   - rotations (corotational / ARAP shear term, w = 2 mu V): the rotation of F's polar decomposition, by
     scaled Newton iterations X <- (g X + X^-T / g) / 2 at the start and then warm-started rotation
     refinements (no SVD; they stay proper rotations when a tet inverts);
-  - unit volume (near-incompressibility, w = lambda V / gamma): F J~^-gamma, where J~ is det F averaged
-    over the tet's nodes (average-nodal-pressure / F-bar: per-tet volume constraints lock a prism layer,
-    there are two tets per degree of freedom). gamma = 1/3 is the projection onto det = 1; a larger gamma
+  - unit volume (near-incompressibility, w = lambda V / gamma): F J^-gamma with J = det F (per tet: on a
+    prism layer this locks, two tets per degree of freedom; `average` uses J averaged over the tet's
+    nodes instead, F-bar, which is not a projection and blew up). gamma = 1/3 is the projection onto
+    det = 1; a larger gamma
     over-relaxes it (a smaller weight in the global matrix for the same stiffness), but at 2/3 the
     iterations of thin, stiff tets oscillate with a factor near -1 and blew up (measured).
 Global: (M (1 + alpha h) / h^2 + (1 + beta / h) L) x+ = rhs, L = sum_t w_t G_t^T G_t, a constant matrix per
