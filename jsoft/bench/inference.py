@@ -45,18 +45,15 @@ def pruned_decoder(sp: dict, tol: float = 1e-7):
 
     A vertex never moves when its folded weight rows (all but the bias row) are below `tol` (metres per
     unit of the last hidden layer): its offset is the constant bias; the matmul reads only the other
-    columns and adds them into it. The hidden layers are `soft_ae.decode`'s (no accessor for them yet).
+    columns and adds them into it. The hidden layers are `soft_ae.decoder_features`.
     """
-    from jsoft import nn
-
-    dec = soft_ae.for_inference(sp)["decoder"]
-    w = np.asarray(dec["folded"])
+    folded = soft_ae.for_inference(sp)
+    w = np.asarray(soft_ae.last_layer(folded))
     moves = np.repeat(np.abs(w[:-1].reshape(w.shape[0] - 1, -1, 3)).max((0, 2)) > tol, 3)
     cols, w_kept, bias = jnp.asarray(np.flatnonzero(moves)), jnp.asarray(w[:-1][:, moves]), jnp.asarray(w[-1])
-    config = nn.ResidualConfig(soft_ae.ACTIVATION)
 
     def decode(z):
-        h = nn.apply_residual_stack(dec["res"], nn.apply_dense(dec["up"], z), config)
+        h = soft_ae.decoder_features(folded, z)
         return bias.at[cols].add(h @ w_kept).reshape(-1, 3)
 
     return decode, float(1.0 - moves.mean())

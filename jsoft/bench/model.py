@@ -127,8 +127,9 @@ def model_summary(params: dict) -> dict:
 
 def decoder_last_layer(params: dict):
     """The weight of the soft-tissue decoder's one big matmul: (P, 3V), or (P + 1, 3V) folded for inference."""
-    dec = params["soft_ae"]["decoder"]  # no soft_ae accessor for it yet
-    return dec["folded"] if "folded" in dec else dec["pca"]["w"]
+    from jsoft.models import soft_ae
+
+    return soft_ae.last_layer(params["soft_ae"])
 
 
 def frame_inputs(params: dict, n: int | None, seed: int = 0):

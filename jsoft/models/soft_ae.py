@@ -155,8 +155,7 @@ def decode(params: dict, z: Array, *, key: Array | None = None, dropout: float =
     Works on trained params and on `for_inference` ones (same numbers up to float rounding).
     """
     dec = params["decoder"]
-    y = nn.apply_dense(dec["up"], z)
-    y = nn.apply_residual_stack(dec["res"], y, _res_config(dropout), key=key)
+    y = decoder_features(params, z, key=key, dropout=dropout)
     if "folded" in dec:
         w = dec["folded"]  # (P + 1, 3V): the last row is the bias, read by a constant 1 appended to y,
         y = jnp.concatenate([y, jnp.ones(y.shape[:-1] + (1,), y.dtype)], -1)  # so it rides inside the matmul
@@ -166,6 +165,20 @@ def decode(params: dict, z: Array, *, key: Array | None = None, dropout: float =
     last = dec["pca"] if train_pca else jax.lax.stop_gradient(dec["pca"])
     x = nn.apply_dense(last, y * norm["scale"]) + norm["mean"]  # the one big matmul, P x 3V
     return x.reshape(x.shape[:-1] + (-1, 3))
+
+
+def decoder_features(params: dict, z: Array, *, key: Array | None = None, dropout: float = 0.0) -> Array:
+    """The decoder up to its last layer: z (..., L) -> (..., P), what `last_layer` multiplies."""
+    dec = params["decoder"]
+    y = nn.apply_dense(dec["up"], z)
+    return nn.apply_residual_stack(dec["res"], y, _res_config(dropout), key=key)
+
+
+def last_layer(params: dict) -> Array:
+    """The decoder's one big weight: (P, 3V), or (P + 1, 3V) with the bias as its last row once folded
+    (`for_inference`); the rest of the decoder is small next to it."""
+    dec = params["decoder"]
+    return dec["folded"] if "folded" in dec else dec["pca"]["w"]
 
 
 def reconstruct(params: dict, delta: Array, *, key: Array | None = None, dropout: float = 0.0,
