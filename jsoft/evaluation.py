@@ -75,6 +75,8 @@ PROTOCOLS = {
     "truth": "simulator truth in; the simulator's own offsets as the target",
 }
 WIN_MEASURES = ("mean_mm", "soft_mm")  # the measures a model is said to beat another on
+# Fewer sequences than this in a group and its interval only reflects the seeds: no win is called there.
+MIN_WIN_SEQUENCES = 2
 
 
 def protocol_data(run, name: str, protocol: str) -> dict:
@@ -118,10 +120,11 @@ def score(run, body, models: dict, names, protocol: str) -> dict:
 def summarise(scores: dict, groups: dict, seed: int = 0) -> dict:
     """Means with 95 % bootstrap intervals per model and group, and the wins (`jsoft.stats`).
 
-    Returns {"models": {model: {group: {"mean", "ci95", "measures": {measure: {"mean", "ci95"}}}}}, "wins":
+    Returns {"models": {model: {group: {"mean", "ci95", "sequences", "measures": {measure: {"mean", "ci95"}}}}}, "wins":
     [{"group", "measure", "better", "worse", "difference", "ci95"}]}: "mean"/"ci95" are the whole-body
-    error in mm; a win is a paired difference (better - worse) whose interval lies below zero. Groups
-    are frame-weighted over their sequences; "all" pools every sequence scored.
+    error in mm; a win is a paired difference (better - worse) whose interval lies below zero, called only
+    in groups of at least MIN_WIN_SEQUENCES sequences. Groups are frame-weighted over their sequences;
+    "all" pools every sequence scored.
     """
     from jsoft.stats import bootstrap_ci, paired
 
@@ -135,9 +138,11 @@ def summarise(scores: dict, groups: dict, seed: int = 0) -> dict:
         for g, idx in groups.items():
             stats = {k: cell(v, idx) for k, v in measures.items() if np.isfinite(v[:, idx]).all()}
             out["models"][m][g] = {"mean": stats["mean_mm"]["mean"], "ci95": list(stats["mean_mm"]["ci95"]),
-                                   "measures": {k: {"mean": c["mean"], "ci95": list(c["ci95"])} for k, c in stats.items()}}
+                                   "sequences": len(idx), "measures": {k: {"mean": c["mean"], "ci95": list(c["ci95"])} for k, c in stats.items()}}
     models = list(scores["values"])
     for g, idx in groups.items():
+        if len(idx) < MIN_WIN_SEQUENCES:
+            continue
         for k in WIN_MEASURES:
             for a in models:
                 for b in models:

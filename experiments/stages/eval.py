@@ -225,10 +225,19 @@ def protocol_section(name: str, what: str, summary: dict) -> list[str]:
             for m, v in models.items()]
     lines += ["95th percentile of the per-vertex error by region, mm (all test sequences):", "",
               _table(rows, ["model"] + [r[4:-3] for r in regions], "{:.1f}"), ""]
-    wins = [w for w in summary["wins"] if w["measure"] in ("mean_mm", "soft_mm")]
-    lines += [f"Wins (paired difference better - worse whose 95 % interval excludes zero), {len(wins)}:", ""]
-    lines += [f"- {w['group']}, {w['measure']}: `{w['better']}` beats `{w['worse']}` by {-w['difference']:.2f} mm "
-              f"[{-w['ci95'][1]:.2f}, {-w['ci95'][0]:.2f}]" for w in wins] or ["- none"]
+    from jsoft.evaluation import MIN_WIN_SEQUENCES
+
+    lines += [f"Wins ({len(summary['wins'])}): `better > worse` (mm, paired 95 % interval), called only where the "
+              f"paired interval excludes zero, in groups of at least {MIN_WIN_SEQUENCES} sequences:", ""]
+    for g in groups:
+        for k in ("mean_mm", "soft_mm"):
+            hits = [w for w in summary["wins"] if w["group"] == g and w["measure"] == k]
+            if hits:
+                lines.append(f"- {g}, {k}: " + "; ".join(
+                    f"`{w['better']} > {w['worse']}` {-w['difference']:.2f} [{-w['ci95'][1]:.2f}, {-w['ci95'][0]:.2f}]"
+                    for w in hits))
+    if not summary["wins"]:
+        lines.append("- none")
     return lines + [""]
 
 
@@ -313,6 +322,8 @@ def write_report(run: Path, metrics: dict, renders: dict, claims: list[str]) -> 
 
 def claims_of(summary: dict, curves: dict) -> list[str]:
     """The headline comparisons under the paper's protocol, each with its interval and verdict, and Figure 7's."""
+    from jsoft.evaluation import MIN_WIN_SEQUENCES
+
     out = []
     models, wins = summary["models"], {(w["group"], w["measure"], w["better"], w["worse"]) for w in summary["wins"]}
     for g in GROUPS:
@@ -324,7 +335,8 @@ def claims_of(summary: dict, curves: dict) -> list[str]:
             for k in ("mean_mm", "soft_mm"):
                 a, b = models["ours"][g]["measures"][k], models[other][g]["measures"][k]
                 verdict = ("win" if (g, k, "ours", other) in wins else "loss" if (g, k, other, "ours") in wins
-                           else "no significant difference")
+                           else "no significant difference" if models["ours"][g]["sequences"] >= MIN_WIN_SEQUENCES
+                           else f"not called ({models['ours'][g]['sequences']} sequence)")
                 out.append(f"fitted protocol, {g}, {k}: ours {_ci(a)} vs {other} {_ci(b)}: {verdict}.")
     for m in ("ours", "dyna_phi", "truth"):
         if m in curves:
