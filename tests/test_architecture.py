@@ -14,7 +14,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("jsoft", "experiments")
 MAX_LINES = 560
 # Longer on purpose, each with its reason in docs/architecture.md ("Module size").
-LONG_OK = {"jsoft/train.py", "jsoft/motion/bvh.py", "jsoft/viz/export.py"}
+LONG_OK = {"jsoft/motion/bvh.py", "jsoft/viz/export.py"}
 
 
 def _modules() -> dict[str, Path]:

@@ -43,6 +43,7 @@ def _run(script: str, devices: int = 4, timeout: float = 240, **env) -> dict:
 TRAIN = """
 import json, jax, jax.numpy as jnp, numpy as np
 from jsoft import distributed, train
+from jsoft.train import step as train_step
 from jsoft.errors import ConfigError
 
 def loss_fn(p, batch, key):
@@ -75,7 +76,7 @@ if jax.process_count() == 1:
         pr, hr = train.fit(loss_fn, params, data, tc, progress=False, ckpt_dir=ckpt)
     out["resumed"] = [hr["resumed_from"], max(float(np.abs(np.asarray(a) - np.asarray(b)).max())
                                               for a, b in zip(jax.tree.leaves(p1), jax.tree.leaves(pr)))]
-placed = train._place(data, mesh)
+placed = train_step.place(data, mesh)
 out["batch_shards"] = sorted({s.data.shape[0] for s in placed["x"].addressable_shards})
 try:
     train.fit(loss_fn, params, data, tc._replace(batch_size=18), progress=False, mesh=mesh)
