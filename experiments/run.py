@@ -13,7 +13,7 @@ import sys
 
 from experiments.stages import all as all_stage  # noqa: A004  (the pipeline's order and the `all` stage)
 
-TOOLS = ["body", "motion", "demo", "export", "bench"]
+TOOLS = ["body", "motion", "demo", "export", "bench", "sweep"]
 
 
 def build_parser() -> argparse.ArgumentParser:

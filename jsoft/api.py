@@ -96,6 +96,21 @@ def stream_step(params, carry, theta_t, trans_t, beta, fps: float = MODEL_FPS):
     return {"state": state, "motion": motion}, offsets
 
 
+def compile_stream(params, fps: float = MODEL_FPS, *, donate_carry: bool = False):
+    """`stream_step` jitted with the weights inside the executable: frame(carry, theta_t, trans_t, beta) ->
+    (carry, offsets_t), the same numbers as `stream_step(params, ...)`.
+
+    For a game loop: the ~80-leaf param tree is not flattened and checked on every call, which on a CPU
+    is about half the time of one avatar's frame (docs/measurements/bench.md). Pass `for_inference(params)`
+    for the folded decoder. `donate_carry` lets XLA reuse the carry's buffers (do not read a carry after
+    passing it in). Compiles on the first call for each input shape.
+    """
+    def frame(carry, theta_t, trans_t, beta):
+        return stream_step(params, carry, theta_t, trans_t, beta, fps)
+
+    return jax.jit(frame, donate_argnums=(0,) if donate_carry else ())
+
+
 def animate(params, body: Body, beta, theta, trans, fps: float = MODEL_FPS):
     """Posed vertices (T, V, 3) with soft tissue: skin(body, beta, theta, trans, apply(...)).
 

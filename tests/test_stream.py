@@ -82,6 +82,17 @@ def test_stream_step_is_step_on_the_causal_descriptor(setup):
     assert np.abs(ref - offline).max() > 1e-4
 
 
+def test_compiled_stream_gives_the_same_numbers(setup):
+    params, theta, trans, beta = setup
+    fast = jsoft.for_inference(params)
+    frame, plain = jsoft.compile_stream(fast, donate_carry=True), jax.jit(jsoft.stream_step)
+    a, b = jsoft.stream_init(fast, (2,)), jsoft.stream_init(fast, (2,))
+    for t in range(5):
+        a, off_a = frame(a, theta[:, t], trans[:, t], beta)
+        b, off_b = plain(fast, b, theta[:, t], trans[:, t], beta)
+        np.testing.assert_allclose(off_a, off_b, atol=1e-6)
+
+
 def test_stream_batch_equals_single(setup):
     params, theta, trans, beta = setup
     fast = jsoft.for_inference(params)

@@ -22,7 +22,7 @@ DEFAULTS = {
         "validation_motions": 2,
         "other_beta_std": 0.5,
         "clips": [],  # clip names (default: every clip of the mocap folder)
-        "mocap": None,  # folder of BVH clips (default: the CMU clips shipped with jsoft)
+        "mocap": None,  # folder of BVH clips or AMASS .npz sequences (subfolders too; default: the shipped CMU clips)
         "mirrors": True,  # mirrored clips are motions of their own
         "held_out_motions": ["09_10", "01_01", "02_04", "07_12"],  # never performed by a training subject
         "motions_per_train_subject": 0,  # 0: share the training motions out round-robin (Dyna-like scarcity)
@@ -136,10 +136,10 @@ def motion_of(clip_path, body, beta, mirror: bool, d: dict):
     """theta, trans of a clip retargeted onto this body (at its shape) at 60 fps: (T, K, 3), (T, 3),
     T <= max_frames. The simulator adds its own burn-in before frame 0 (a point reflection of the motion),
     so every frame of a clip is kept, even for the 1 s running clips."""
-    from jsoft.motion import load_bvh, resample, retarget
+    from jsoft.motion import load_for_body, resample, retarget
     from jsoft.motion import mirror as mirror_motion
 
-    theta, trans, fps = retarget(load_bvh(clip_path), body, beta)
+    theta, trans, fps = retarget(load_for_body(clip_path, body), body, beta)
     theta, trans = resample(theta, trans, fps, FPS)
     if mirror:
         theta, trans = mirror_motion(theta, trans, body, beta)
@@ -189,7 +189,8 @@ def run(args: argparse.Namespace) -> int:
     out = run_dir / "data"
     h5 = out / "dyna.h5"
     body = load_body(cfg)
-    files = {motion.clip_name(p): p for p in motion.clip_files(motion.clips_folder(d["mocap"]), d["clips"] or None)}
+    folder = motion.clips_folder(d["mocap"], motion.CLIP_SUFFIXES)
+    files = {motion.clip_name(p): p for p in motion.motion_files(folder, d["clips"] or None)}
     subjects = subject_betas(d, body.num_betas, cfg["seed"])
     splits = plan(d, subjects, sorted(files))
     regions = paint(body)

@@ -33,7 +33,7 @@ def run(args: argparse.Namespace) -> int:
 
     params, _, body = load_run(Path(args.run))
     folder = motion.clips_folder(args.clips, motion.CLIP_SUFFIXES)  # --clips, $JSOFT_MOCAP or the shipped clips
-    paths = {motion.clip_name(p): p for p in motion.clip_files(folder, suffixes=motion.CLIP_SUFFIXES)}
+    paths = {motion.clip_name(p): p for p in motion.motion_files(folder)}
     first = args.clip or next(iter(paths))
     if first not in paths:
         raise InputError(folder, f"no clip named {first!r}", f"one of {', '.join(list(paths)[:8])} ...")

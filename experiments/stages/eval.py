@@ -136,11 +136,11 @@ def render_clips(model_params, body, clips, frames: int, gif_frames: int, out: P
     """Figure-8 style frames (new motion, new subject) and a GIF of a heavy and a thin body running."""
     from jsoft import api, motion
     from jsoft.body import skin
-    from jsoft.motion import load_bvh, resample, retarget
+    from jsoft.motion import load_for_body, resample, retarget
     from jsoft.viz.render import colormap, render, save_gif, save_png, tile
 
     shapes = {"heavy (beta1 = -2)": -2.0, "thin (beta1 = +0.5)": 0.5}
-    files = {motion.clip_name(p): p for p in motion.clip_files(motion.clips_folder(mocap))}
+    files = {motion.clip_name(p): p for p in motion.motion_files(motion.clips_folder(mocap, motion.CLIP_SUFFIXES))}
     written = {}
     faces = np.asarray(body.faces)
     for clip in clips:
@@ -151,7 +151,7 @@ def render_clips(model_params, body, clips, frames: int, gif_frames: int, out: P
         for label, b1 in shapes.items():
             beta = np.zeros(body.num_betas, np.float32)
             beta[1] = b1
-            theta, trans, fps = retarget(load_bvh(files[clip]), body, beta)
+            theta, trans, fps = retarget(load_for_body(files[clip], body), body, beta)
             theta, trans = resample(theta, trans, fps, FPS)
             theta, trans = theta[:600], trans[:600]
             off = np.asarray(jax.jit(api.apply)(model_params, api.descriptor(model_params, jnp.asarray(theta),

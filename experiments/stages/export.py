@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jsoft.errors import InputError, StageOrderError
+from jsoft.errors import InputError
 
 FORMATS = ("ply", "obj", "pc2", "glb", "usd", "onnx")
 

@@ -115,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
     body = jb.default() if args.body == "default" else jb.load(args.body)
     beta = np.zeros(body.num_betas, np.float32)
     # An AMASS sequence is turned Y up about the pelvis of a 24-joint SMPL body, when that is the body.
-    src = jm.load(clip) if jm.is_bvh(clip) else jm.load(clip, body=body if body.num_joints == 24 else None)
+    src = jm.load_for_body(clip, body)
     r = jm.retarget(src, body)
     theta, trans = jm.resample(r.theta, r.trans, r.fps, args.fps)
     print(f"{jm.clip_name(clip)}: retargeted {len(r.theta)} frames at {r.fps:g} fps, {len(theta)} at {args.fps:g}",

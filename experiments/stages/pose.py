@@ -16,8 +16,7 @@ DEFAULTS = {
         "epochs": 20,
         "batch_size": 256,
         "learning_rate": 1.0e-3,
-        "mocap": None,  # folder of BVH clips (default: the CMU set)
-        "amass": None,  # optional folder of AMASS .npz sequences (used only with an SMPL body)
+        "mocap": None,  # folder of BVH clips or AMASS .npz sequences (default: the shipped CMU clips)
         "stride": 1,  # keep every n-th frame of the native-rate clips (1 = all)
         "basis_poses": 4000,  # poses used to fit the mesh PCA basis
         "figure_frames": 4,
@@ -55,7 +54,7 @@ def test_clip_names(run) -> set[str]:
 
 def collect_poses(body, files, stride: int, exclude: set[str], progress=True):
     """theta (N, K, 3) of every clip and its mirror at the native rate, skipping excluded clip ids."""
-    from jsoft.motion import clip_name, load_bvh, mirror, retarget
+    from jsoft.motion import clip_name, load_for_body, mirror, retarget
     from jsoft.progress import progress_bar
 
     train, held, used = [], [], []
@@ -63,7 +62,7 @@ def collect_poses(body, files, stride: int, exclude: set[str], progress=True):
     for path in files:
         bar.update()
         clip = clip_name(path)
-        theta, _, _ = retarget(load_bvh(path), body)
+        theta, _, _ = retarget(load_for_body(path, body), body)
         theta = np.asarray(theta, np.float32)[::stride]
         both = np.concatenate([theta, mirror(theta, None, body)[0]])
         if clip in exclude:
@@ -134,7 +133,8 @@ def run(args: argparse.Namespace) -> int:
                                   mesh_pcs=p["mesh_pcs"])
     exclude = test_clip_names(run_dir)
     with Timer() as t_collect:
-        theta, held, used = collect_poses(body, motion.clip_files(motion.clips_folder(p["mocap"])), p["stride"], exclude)
+        files = motion.motion_files(motion.clips_folder(p["mocap"], motion.CLIP_SUFFIXES))
+        theta, held, used = collect_poses(body, files, p["stride"], exclude)
     if held is None:  # no data split yet: hold out every 10th second-long block
         block = (np.arange(len(theta)) // 120) % 10 == 9
         theta, held = theta[~block], theta[block]

@@ -32,14 +32,6 @@ from jsoft.models import pose_ae, regressor, soft_ae
 FRAMES_PER_CALL = 512  # 512 x 3436 x 3 x 4 B = 21 MB of offsets per call at the default body
 
 
-def _closed_stream(params: dict):
-    """`jsoft.stream_step` with the params baked into the executable: no 80-leaf argument to flatten per call."""
-    def frame(carry, theta_t, trans_t, beta):
-        return jsoft.stream_step(params, carry, theta_t, trans_t, beta)
-
-    return frame
-
-
 def pruned_decoder(sp: dict, tol: float = 1e-7):
     """(decode(z) (L,) -> (V, 3) with the columns of vertices that never move dropped, fraction dropped).
 
@@ -95,8 +87,8 @@ def bench_inference(params: dict, *, rounds: int = 30, avatars=(1, 16, 256), fra
     }
     if variants:
         # Params baked into the executable as constants: nothing to flatten and check per call.
-        baked = jax.jit(_closed_stream(params))
-        donated = jax.jit(_closed_stream(params), donate_argnums=0)
+        baked = jsoft.compile_stream(params)
+        donated = jsoft.compile_stream(params, donate_carry=True)
         thunks["baked_params"] = streaming(lambda c: baked(c, theta, trans, beta), carry)
         thunks["baked_params_donated_carry"] = streaming(lambda c: donated(c, theta, trans, beta), jsoft.stream_init(params))
         # Waiting only every 10th frame: dispatch of frame t+1 overlaps the computation of frame t.
@@ -104,14 +96,14 @@ def bench_inference(params: dict, *, rounds: int = 30, avatars=(1, 16, 256), fra
         for name in ("bfloat16", "float16"):
             low = soft_ae.for_inference(raw["soft_ae"], jnp.dtype(name))
             thunks[f"decoder_{name}"] = blocking(jax.jit(soft_ae.decode), low, z)
-            f_low = jax.jit(_closed_stream({**params, "soft_ae": low}))
+            f_low = jsoft.compile_stream({**params, "soft_ae": low})
             thunks[f"baked_params_{name}"] = streaming(lambda c, f=f_low: f(c, theta, trans, beta), carry)
         # The trained tree as saved (scale, bias and mean applied after the big matmul).
         thunks["decoder_unfolded"] = blocking(jax.jit(soft_ae.decode), raw["soft_ae"], z)
         f_raw = jax.jit(jsoft.stream_step)
         thunks["whole_frame_unfolded"] = streaming(lambda c: f_raw(raw, c, theta, trans, beta), carry)
         # The baked frame compiled ahead of time and called as an object: no jit cache lookup per call.
-        aot = jax.jit(_closed_stream(params)).lower(carry, theta, trans, beta).compile()
+        aot = jsoft.compile_stream(params).lower(carry, theta, trans, beta).compile()
         thunks["compiled_object"] = streaming(lambda c: aot(c, theta, trans, beta), carry)
         pruned, pruned_fraction = pruned_decoder(raw["soft_ae"])
         thunks["decoder_pruned"] = blocking(jax.jit(pruned), z)
@@ -174,13 +166,13 @@ def bench_inference(params: dict, *, rounds: int = 30, avatars=(1, 16, 256), fra
         th_n, tr_n, beta_n, _ = frame_inputs(params, n, seed=n)
         g_n = jnp.asarray(np.random.default_rng(n).normal(size=(n, t_len, gamma.shape[-1])), jnp.float32)
         app, app_s, apply_xla[str(n)] = compile_fn(jsoft.apply, params, g_n, beta_n)
-        fr_n = jax.jit(_closed_stream(params))
+        fr_n = jsoft.compile_stream(params)
         th = {"apply": blocking(app, params, g_n, beta_n, frames=n * t_len),
               "stream_frame": streaming(fr_n, jsoft.stream_init(params, (n,)), th_n, tr_n, beta_n, frames=n)}
         if variants:
             p16 = jsoft.for_inference(raw, jnp.bfloat16)
             th["apply_bfloat16"] = blocking(jax.jit(jsoft.apply), p16, g_n, beta_n, frames=n * t_len)
-            f16 = jax.jit(_closed_stream(p16))
+            f16 = jsoft.compile_stream(p16)
             th["stream_frame_bfloat16"] = streaming(f16, jsoft.stream_init(params, (n,)), th_n, tr_n, beta_n, frames=n)
             th["apply_unfolded"] = blocking(jax.jit(jsoft.apply), raw, g_n, beta_n, frames=n * t_len)
         calls = max(1, min(10, 2048 // (n * t_len)))
