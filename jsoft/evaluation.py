@@ -100,11 +100,14 @@ def score(run, body, models: dict, names, protocol: str) -> dict:
     """
     from jsoft.body.regions import paint
     from jsoft.metrics import sequence_metrics, soft_mask
+    from jsoft.progress import progress_bar
 
     regions = paint(body)
     values = {m: {} for m in models}
     frames = []
+    bar = progress_bar(len(names), f"eval: {protocol} protocol", unit="sequence")
     for j, name in enumerate(names):
+        bar.update()
         d = protocol_data(run, name, protocol)
         frames.append(len(d["target"]))
         mask = soft_mask(d["truth"])
@@ -114,6 +117,7 @@ def score(run, body, models: dict, names, protocol: str) -> dict:
                                        regions.names, FPS)
                 for k, v in row.items():
                     values[m].setdefault(k, np.full((len(fns), len(names)), np.nan))[s, j] = v
+    bar.close()
     return {"names": list(names), "frames": np.asarray(frames, np.float64), "values": values}
 
 

@@ -379,6 +379,7 @@ def run(args: argparse.Namespace) -> int:
     timings = {}
     models, dyna_reports = {"zero": [zero_model(body)]}, {}
     for shape in ("phi", "beta"):
+        print(f"eval: fitting the Dyna-style baseline on {shape}", flush=True)
         with Timer() as t:
             fn, dyna_reports[f"dyna_{shape}"] = dyna_model(run_dir, body, splits["sequences"]["train"], e["dyna_latent"],
                                                            cfg["seed"], shape)
@@ -411,11 +412,13 @@ def run(args: argparse.Namespace) -> int:
             protocols[protocol] = summarise(scores, groups, cfg["seed"])
         timings[f"score_{protocol}_s"] = t.s
     speed_names = (groups["new_body"] + groups["new_both"] + groups["new_motion"])[: e["speed_sequences"]]
+    print(f"eval: speed vs beta[1] ({len(e['beta1'])} shapes x {len(speed_names)} sequences simulated)", flush=True)
     with Timer() as t:
         curves = speed_curves(run_dir, body, {k: v[0] for k, v in models.items() if k != "zero"}, speed_names,
                               e["beta1"], e["speed_frames"])
     timings["speed_s"] = t.s
     full, _ = api.load(run_dir / "model.msgpack")
+    print("eval: runtime profile", flush=True)
     runtime = runtime_profile(full, e["runtime_rounds"])
     runtime["machine"] = f"{platform.processor() or platform.machine()}, {__import__('os').cpu_count()} cores"
     (run_dir / "figures").mkdir(exist_ok=True)
@@ -426,6 +429,7 @@ def run(args: argparse.Namespace) -> int:
                                       ("regress", "regress_curves.png", "regressor (this run's model)", "zero offsets")):
         if before.get(stage, {}).get("curves"):
             curve_figure(before[stage]["curves"], run_dir / "figures" / name, title, floor)
+    print("eval: renders", flush=True)
     with Timer() as t:
         renders = render_clips(full, body, e["render_clips"], e["render_frames"], e["gif_frames"], run_dir / "renders",
                                cfg["data"]["mocap"])
