@@ -152,6 +152,29 @@ def test_smplx_model_npz(tmp_path, columns):
     check_skins_like_reference(body, d, d["J_regressor"])
 
 
+def test_smplx_expression_is_kept_apart_and_folds_in_by_hand(tmp_path):
+    d = family_model("smplx", 20)
+    path = tmp_path / "SMPLX_FEMALE.npz"
+    write_npz_with_objects(path, d, family_objects("smplx"))
+    body = jb.load(path)
+    assert body.num_expressions == 10 and body.num_betas == 10
+    psi = np.linspace(-1.0, 1.0, 10).astype(np.float32)
+    # By hand, the smplx way: expression directions are the columns after the shape ones, joints regressed.
+    rest = d["v_template"] + d["shapedirs"][..., 10:] @ psi
+    posed = jb.skin(jb.with_expression(body, psi), np.zeros(10, np.float32), np.zeros((55, 3), np.float32),
+                    np.zeros(3, np.float32))
+    np.testing.assert_allclose(posed, rest, atol=1e-5)
+    np.testing.assert_allclose(jb.joints(jb.with_expression(body, psi), np.zeros(10, np.float32)),
+                               d["J_regressor"] @ rest, atol=1e-5)
+    # Zero expression is the body as loaded; the jsoft file keeps the directions.
+    np.testing.assert_allclose(jb.with_expression(body, np.zeros(10, np.float32)).template, body.template)
+    jb.save(body, tmp_path / "mine.npz")
+    again = jb.load(tmp_path / "mine.npz")
+    np.testing.assert_array_equal(again.exprdirs, body.exprdirs)
+    with pytest.raises(ValueError, match="no expression"):
+        jb.with_expression(jb.load(tmp_path / "mine.npz").replace(exprdirs=None, j_exprdirs=None), psi)
+
+
 def test_model_npz_reads_only_the_keys_a_body_uses(tmp_path, monkeypatch):
     d = family_model("smplx", 20)
     path = tmp_path / "SMPLX_MALE.npz"

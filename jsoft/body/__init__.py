@@ -21,11 +21,11 @@ from jsoft.body.lbs import (
     unskin,
     vertex_transforms,
 )
-from jsoft.body.model import Body, kinematic_levels, make_meta
+from jsoft.body.model import Body, kinematic_levels, make_meta, with_expression
 
 __all__ = [
     "Body", "default", "load", "save", "validate", "skin", "unskin", "shaped", "joints", "pose_feature",
     "pose_blend", "rest_vertices", "forward_kinematics", "joint_transforms", "vertex_transforms",
     "offsets_from_mesh", "face_normals", "vertex_normals", "volume", "stature", "kinematic_levels",
-    "make_meta", "rotations",
+    "make_meta", "rotations", "with_expression",
 ]

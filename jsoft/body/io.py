@@ -109,6 +109,14 @@ def validate(body: Body, path=None) -> Body:
                    f"{name} is not a left-right involution of {n} indices")
     if body.tpose is not None:
         _check(path, np.asarray(body.tpose).shape == (k, 3), f"tpose has shape {np.asarray(body.tpose).shape}", f"({k}, 3)")
+    if (body.exprdirs is None) != (body.j_exprdirs is None):
+        raise InputError(path, "expression blend shapes without their joint directions (or the reverse)")
+    if body.exprdirs is not None:
+        e = np.asarray(body.exprdirs).shape[-1]
+        _check(path, np.asarray(body.exprdirs).shape == (v, 3, e) and np.asarray(body.j_exprdirs).shape == (k, 3, e),
+               f"exprdirs {np.asarray(body.exprdirs).shape} / j_exprdirs {np.asarray(body.j_exprdirs).shape}",
+               f"({v}, 3, E) / ({k}, 3, E)")
+        _check(path, bool(np.all(np.isfinite(np.asarray(body.exprdirs)))), "'exprdirs' holds non-finite values")
     return body
 
 
@@ -213,8 +221,11 @@ def _from_smpl_dict(d: dict, path, source: str, skipped: tuple[str, ...] = ()) -
     found = _gender(d, path)
     if found is not None:
         info["gender"], info["gender_from"] = found
-    if expression.stop > expression.start:
-        # The Body has no expression field yet: the expression directions are not loaded (zero expression).
+    exprdirs = j_exprdirs = None
+    if expression.stop > expression.start:  # SMPL-X: kept apart, zero unless `with_expression` folds one in
+        exprdirs = stored[..., expression]
+        with np.errstate(over="ignore", invalid="ignore"):
+            j_exprdirs = np.einsum("kv,vce->kce", reg, exprdirs.astype(np.float64)).astype(np.float32)
         info["expression_components"] = expression.stop - expression.start
     for key, side in (("hands_meanl", "left"), ("hands_meanr", "right")):
         mean = _optional(path, d, key, 1, np.float32)
@@ -226,7 +237,8 @@ def _from_smpl_dict(d: dict, path, source: str, skipped: tuple[str, ...] = ()) -
     body = Body(
         template=template, faces=faces.astype(np.int32), shapedirs=shapedirs, posedirs=posedirs,
         j_template=j_template, j_shapedirs=j_shapedirs, weights=weights, mirror_vertices=mirror,
-        mirror_joints=None if family is None else _mirror_joints(names), tpose=None,
+        mirror_joints=None if family is None else _mirror_joints(names), tpose=None, exprdirs=exprdirs,
+        j_exprdirs=j_exprdirs,
         parents=tuple(int(p) for p in parents), joint_names=names, meta=make_meta(info),
     )
     return validate(body, path)
@@ -280,7 +292,8 @@ def _from_jsoft_dict(d: dict, path) -> Body:
         raise InputError(path, f"meta_json is not valid JSON ({describe(err)})") from None
     _check(path, isinstance(info, dict), f"meta_json holds a {type(info).__name__}", "a JSON object")
     optional = {}
-    for key, dtype in (("mirror_vertices", np.int32), ("mirror_joints", np.int32), ("tpose", np.float32)):
+    for key, dtype in (("mirror_vertices", np.int32), ("mirror_joints", np.int32), ("tpose", np.float32),
+                       ("exprdirs", np.float32), ("j_exprdirs", np.float32)):
         optional[key] = _array(path, d, key, None, dtype) if key in d else None
     info["zero_posedirs"] = not bool(np.any(arrays["posedirs"]))
     body = Body(faces=faces, parents=parents, joint_names=names, meta=make_meta(info), **arrays, **optional)
@@ -291,7 +304,8 @@ def load(path) -> Body:
     """Read a body model: an SMPL / SMPL+H / SMPL-X .pkl or .npz, or a jsoft body .npz.
 
     SMPL-family bodies get the family's joint names (24 / 52 / 55 joints, as smplx names them) and
-    only the shape blend shapes (SMPL-X's expression ones are split off and not loaded); `info` records
+    the shape blend shapes as betas (SMPL-X's expression ones are kept apart in `exprdirs`: zero
+    expression unless `jsoft.body.with_expression` folds one in); `info` records
     the model, gender, skipped object keys and the expression size. See docs/model-files.md.
     """
     path = os.fspath(path)
@@ -324,6 +338,7 @@ def save(body: Body, path) -> None:
     for key in ("mirror_vertices", "mirror_joints"):
         if getattr(body, key) is not None:
             out[key] = getattr(body, key).astype(np.int32)
-    if body.tpose is not None:
-        out["tpose"] = body.tpose.astype(np.float32)
+    for key in ("tpose", "exprdirs", "j_exprdirs"):
+        if getattr(body, key) is not None:
+            out[key] = getattr(body, key).astype(np.float32)
     save_npz(path, out)

@@ -11,10 +11,11 @@ import json
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 ARRAY_FIELDS = ("template", "faces", "shapedirs", "posedirs", "j_template", "j_shapedirs", "weights")
-OPTIONAL_FIELDS = ("mirror_vertices", "mirror_joints", "tpose")
+OPTIONAL_FIELDS = ("mirror_vertices", "mirror_joints", "tpose", "exprdirs", "j_exprdirs")
 STATIC_FIELDS = ("parents", "joint_names", "meta")
 
 
@@ -34,6 +35,9 @@ class Body:
       mirror_vertices (V,) int32   index of each vertex's left-right mirror (x -> -x)
       mirror_joints (K,) int32     index of each joint's mirror
       tpose (K, 3)                 local axis-angle rotations that take the rest pose to a T-pose
+      exprdirs (V, 3, E)           SMPL-X expression blend shapes, kept apart from the shape ones (zero
+                                   expression unless folded in by `with_expression`)
+      j_exprdirs (K, 3, E)         their joint directions
     Static (hashable, part of the tree structure):
       parents                  parent index per joint, -1 for the root; parents[j] < j
       joint_names              one name per joint
@@ -50,6 +54,8 @@ class Body:
     mirror_vertices: Any = None
     mirror_joints: Any = None
     tpose: Any = None
+    exprdirs: Any = None
+    j_exprdirs: Any = None
     parents: tuple[int, ...] = ()
     joint_names: tuple[str, ...] = ()
     meta: tuple[tuple[str, str], ...] = ()
@@ -61,6 +67,10 @@ class Body:
     @property
     def num_joints(self) -> int:
         return len(self.parents)
+
+    @property
+    def num_expressions(self) -> int:
+        return 0 if self.exprdirs is None else int(self.exprdirs.shape[-1])
 
     @property
     def num_betas(self) -> int:
@@ -85,6 +95,15 @@ class Body:
     def with_betas(self, n: int) -> "Body":
         """The same body keeping only the first n shape components."""
         return self.replace(shapedirs=self.shapedirs[..., :n], j_shapedirs=self.j_shapedirs[..., :n])
+
+
+def with_expression(body: Body, expression) -> Body:
+    """The body with an SMPL-X expression psi (E,) folded into its template and joints (pure, jit-able):
+    T' = T + exprdirs @ psi, J' = J + j_exprdirs @ psi, so `skin` / `unskin` pose that face unchanged."""
+    if body.exprdirs is None:
+        raise ValueError("this body has no expression blend shapes (only SMPL-X models do)")
+    return body.replace(template=body.template + jnp.einsum("vce,e->vc", body.exprdirs, expression),
+                        j_template=body.j_template + jnp.einsum("kce,e->kc", body.j_exprdirs, expression))
 
 
 def make_meta(info: dict) -> tuple[tuple[str, str], ...]:
