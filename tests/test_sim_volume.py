@@ -161,3 +161,17 @@ def test_offsets_round_trip_through_lbs(toy_sim):
     free = np.asarray(sim.shape(beta).skin_free) > 0
     assert (delta[:, ~free] == 0).all()  # kinematic skin: Delta exactly 0
     np.testing.assert_allclose(np.asarray(lbs.skin(body, beta, theta, trans, delta)), x, atol=1e-4)
+
+
+def test_position_constraints_contact_reach_and_pin():
+    """pd.project: a node sinks at most half its depth, travels at most `reach`, and pin 1 is kinematic."""
+    target = jnp.zeros((3, 3, 1))
+    normal = jnp.broadcast_to(jnp.array([0.0, 1.0, 0.0])[None, :, None], (3, 3, 1))
+    depth = jnp.full((3, 1), 0.02)
+    x = jnp.array([[0.0, -0.05, 0.0], [0.1, 0.0, 0.0], [0.003, 0.004, 0.0]])[..., None]
+    pin = jnp.array([[0.0], [0.0], [1.0]])
+    out = np.asarray(pd.project(x, (target, pin, jnp.full((3,), 0.03), normal, depth)))[..., 0]
+    np.testing.assert_allclose(out[0], [0.0, -0.01, 0.0], atol=1e-7)  # contact: -depth / 2
+    np.testing.assert_allclose(out[1], [0.03, 0.0, 0.0], atol=1e-7)  # strain limit
+    np.testing.assert_allclose(out[2], 0.0, atol=1e-7)  # pinned to the skinning
+    assert pd.project(x, None) is x

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 
 
-def _incidence(flat: np.ndarray, num_vertices: int) -> np.ndarray:
+def incidence(flat: np.ndarray, num_vertices: int) -> np.ndarray:
     """(V, K) int32 table: for each vertex the positions in `flat` that hold it, padded with len(flat)."""
     order = np.argsort(flat, kind="stable")
     counts = np.bincount(flat, minlength=num_vertices)
@@ -49,7 +49,7 @@ def _unit_normals_op(key: bytes, num_faces: int, num_vertices: int):
     vertex-to-corner table, which is a gather. Reverse mode only (custom_vjp).
     """
     flat = np.frombuffer(key, np.int32)
-    table = _incidence(flat, num_vertices)
+    table = incidence(flat, num_vertices)
 
     def forward(xt):
         c = xt[flat].reshape((num_faces, 3) + xt.shape[1:])  # (F, corner, xyz, N)

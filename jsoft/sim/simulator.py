@@ -419,13 +419,7 @@ class Simulator:
                 raise NumericalError(f"simulation blew up in sequence {name} at {when} "
                                      f"in region {region} (vertex {vid}): non-finite or "
                                      f"|u'| > {cfg.max_speed} m/s; raise substeps or check the motion")
-            x = np.asarray(x)
-            delta = np.asarray(delta)
-            for j, (job_id, _) in enumerate(items):
-                lo, hi = max(k0, burn), min(k0 + c, lengths[j])
-                if hi > lo:
-                    yield Chunk(job_id, lo - burn, np.ascontiguousarray(x[lo - k0:hi - k0, ..., j]),
-                                np.ascontiguousarray(delta[lo - k0:hi - k0, ..., j]))
+            yield from chunks_of(items, np.asarray(x), np.asarray(delta), k0, lengths, burn)
         strain = np.asarray(state.strain_hits)
         contact = np.asarray(state.contact_hits)
         peak = np.asarray(state.peak)
@@ -451,16 +445,7 @@ class Simulator:
 
     def simulate_many(self, jobs: Sequence[Job]) -> list[SimResult]:
         """Several sequences, whole arrays in memory, in the order of `jobs` (tests, checks, small runs)."""
-        vs, ds, stats = [[] for _ in jobs], [[] for _ in jobs], [{} for _ in jobs]
-        for ev in self.stream(jobs):
-            if isinstance(ev, Chunk):
-                vs[ev.job].append(ev.vertices)
-                ds[ev.job].append(ev.offsets)
-            else:
-                stats[ev.job] = ev.stats
-        V = self.body.num_vertices
-        cat = lambda a: np.concatenate(a) if a else np.zeros((0, V, 3), np.float32)
-        return [SimResult(cat(v), cat(d), st) for v, d, st in zip(vs, ds, stats)]
+        return collect(self.stream(jobs), len(jobs), self.body.num_vertices)
 
     def simulate_one(self, job: Job) -> SimResult:
         """One sequence, whole arrays in memory."""
@@ -473,6 +458,31 @@ class SimResult(NamedTuple):
     vertices: np.ndarray
     offsets: np.ndarray
     stats: dict
+
+
+def chunks_of(items, x, delta, k0: int, lengths, burn: int) -> Iterator[Chunk]:
+    """The Chunk events of one scan call over frames k0 .. k0 + len(x) (lead-in included) of a batch:
+    x, delta (C, V, 3, N); items [(job id, Job)] of the batch's real sequences; lengths their frame
+    counts with the lead-in; frames before `burn` and after a sequence's end are dropped (shared by every
+    engine)."""
+    for j, (job_id, _) in enumerate(items):
+        lo, hi = max(k0, burn), min(k0 + len(x), lengths[j])
+        if hi > lo:
+            yield Chunk(job_id, lo - burn, np.ascontiguousarray(x[lo - k0:hi - k0, ..., j]),
+                        np.ascontiguousarray(delta[lo - k0:hi - k0, ..., j]))
+
+
+def collect(events: Iterator[Chunk | Done], num_jobs: int, num_vertices: int) -> list[SimResult]:
+    """An engine's event stream gathered into whole arrays per job, in job order."""
+    vs, ds, stats = [[] for _ in range(num_jobs)], [[] for _ in range(num_jobs)], [{} for _ in range(num_jobs)]
+    for ev in events:
+        if isinstance(ev, Chunk):
+            vs[ev.job].append(ev.vertices)
+            ds[ev.job].append(ev.offsets)
+        else:
+            stats[ev.job] = ev.stats
+    cat = lambda a: np.concatenate(a) if a else np.zeros((0, num_vertices, 3), np.float32)  # noqa: E731
+    return [SimResult(cat(v), cat(d), st) for v, d, st in zip(vs, ds, stats)]
 
 
 def simulate(body, beta, theta, trans, params: TissueParams | None = None, config: SimConfig = SimConfig(),

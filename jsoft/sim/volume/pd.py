@@ -31,7 +31,7 @@ import numpy as np
 import scipy.linalg
 import scipy.sparse
 
-from jsoft.body.geometry import _incidence
+from jsoft.body.geometry import incidence
 
 
 class Params(NamedTuple):
@@ -112,7 +112,7 @@ def build_system(rest_nodes, tets, num_free: int, mu, lam, density: float, param
     k[np.diag_indices(num_free)] += node_mass[:num_free] * (1.0 + params.alpha * h) / h ** 2
     k_inv = scipy.linalg.cho_solve(scipy.linalg.cho_factor(k), np.eye(num_free)) if num_free else k
     flat = tets.ravel()
-    corner_table = _incidence(flat, n)  # positions in flat, padded with 4T
+    corner_table = incidence(flat, n)  # positions in flat, padded with 4T
     node_tets = np.where(corner_table < len(flat), corner_table // 4, len(tets)).astype(np.int32)
     share = np.where(node_tets < len(tets), np.append(vol, 0.0)[node_tets], 0.0)
     node_w = share / np.maximum(share.sum(1, keepdims=True), 1e-30)
@@ -271,12 +271,31 @@ def local_targets(sys: System, par: Params, x_all, r):
     return q, j, rr
 
 
-def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r):
+def project(x, hold):
+    """The position constraints after a global solve, hold = (x^ (n_f, 3, N) skinned positions, pin (n_f, N)
+    in [0, 1], reach (n_f,) m, normal (n_f, 3, N) unit skinned normals, depth (n_f, N) m), in this order:
+    inner-body contact d.n >= -depth / 2 for d = x - x^ (a node may sink at most half-way to the inner
+    surface it hangs on: the bone / muscle under the fat; without it running crushed the breast tets,
+    measured); the strain limit |d| <= reach (about one tissue depth); the pin x <- x^ + (1 - pin) d (1 =
+    kinematic this step: the node sits on a tet that the skinning itself crushes)."""
+    if hold is None:
+        return x
+    target, pin, reach, normal, depth = hold
+    d = x - target
+    dn = jnp.sum(d * normal, axis=1)
+    d = d + normal * jnp.maximum(-0.5 * depth - dn, 0.0)[:, None, :]
+    norm = jnp.sqrt(jnp.sum(d * d, axis=1, keepdims=True))
+    d = d * jnp.minimum(1.0, reach[:, None, None] / jnp.maximum(norm, 1e-12))
+    return target + d * (1.0 - pin[:, None, :])
+
+
+def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r, hold=None):
     """One implicit-Euler step of every sequence.
 
     x, v (n_f, 3, N) free positions / velocities; xk, xk_new (n_k, 3, N) kinematic positions at the start
     and end of the step; vhat (n_f, 3, N) skinned velocity of the free nodes (the damping's reference);
-    a_ext (n_f, 3, N) external acceleration (gravity); r (T, 3, 3, N) the tets' rotations (warm start).
+    a_ext (n_f, 3, N) external acceleration (gravity); r (T, 3, 3, N) the tets' rotations (warm start);
+    hold: None or the position constraints of `project`, applied after every global solve.
     Returns (x+, v+, det F (T, N) at x+, rotations).
     """
     h = par.h
@@ -298,7 +317,8 @@ def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r):
     def body(k, carry):
         xf, x_prev, omega, rot = carry
         q, _, rot = local_targets(sys, par, jnp.concatenate([xf, xk_new]), rot)
-        x_hat = _solve(sys, b + node_forces(sys, [[q[i][j] + const[i][j] for j in range(3)] for i in range(3)]))
+        x_hat = project(_solve(sys, b + node_forces(sys, [[q[i][j] + const[i][j] for j in range(3)] for i in range(3)])),
+                        hold)
         if rho <= 0:
             return x_hat, xf, omega, rot
         omega = jnp.where(k < par.delay, 1.0, jnp.where(k == par.delay, 2.0 / (2.0 - rho * rho),

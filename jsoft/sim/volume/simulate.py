@@ -31,7 +31,7 @@ from jsoft.body.lbs import has_pose_correctives
 from jsoft.body.regions import Regions, paint, population_stats
 from jsoft.errors import InputError, NumericalError
 from jsoft.sim.core import GRAVITY
-from jsoft.sim.simulator import Chunk, Done, Job, lead_in_affines
+from jsoft.sim.simulator import Chunk, Done, Job, SimResult, chunks_of, collect, lead_in_affines
 from jsoft.sim.tissue import TissueParams, tissue
 from jsoft.sim.volume import pd, tets
 
@@ -50,7 +50,9 @@ class VolumeConfig:
     motion's point reflection about frame 0, as in the surface model) dropped from the output; chunk:
     frames per compiled scan call; modulus_scale: multiplies mu = rho (4 h f)^2 (calibration: a one-layer
     region is not the infinite shear layer of that formula); max_speed: |v| above this (m/s) or a
-    non-finite value is a blow-up.
+    non-finite value is a blow-up; reach: a free node stays within reach x its tissue depth of its skinned
+    place (`pd.project`; 0 = off); crease: per step, the free nodes of a tet whose volume ratio under pure
+    skinning falls below crease + 0.3 are pulled towards their skinned place, fully at crease (0 = off).
     """
 
     layers: int = 1
@@ -72,6 +74,8 @@ class VolumeConfig:
     burn_in: int = 30
     chunk: int = 60
     max_speed: float = 30.0
+    reach: float = 1.0
+    crease: float = 0.5
 
     def replace(self, **kw) -> VolumeConfig:
         return dataclasses.replace(self, **kw)
@@ -102,13 +106,17 @@ class Layout(NamedTuple):
 class Shape(NamedTuple):
     """Per-shape arrays for the scan (jnp): sys (pd.System); rest (n, 3) rest nodes in solver order;
     weights (n, K) skinning weights of each node; skin (V,) solver index of each skin node; skin_free (V,)
-    1 where the skin vertex is simulated, 0 where it is kinematic."""
+    1 where the skin vertex is simulated, 0 where it is kinematic; reach (n_f,) the free nodes' displacement
+    limit, m (`VolumeConfig.reach`); inner (n_f,) the index among the kinematic nodes of the inner-surface
+    node of each free node's vertex (the skinned normal and depth of the contact constraint)."""
 
     sys: pd.System
     rest: jax.Array
     weights: jax.Array
     skin: jax.Array
     skin_free: jax.Array
+    reach: jax.Array
+    inner: jax.Array
 
 
 def thickness_of(params: TissueParams, config: VolumeConfig) -> np.ndarray:
@@ -197,8 +205,11 @@ def shape_arrays(body, beta, params: TissueParams, lay: Layout, regions: Regions
                           config.params(), group, len(regions.names))
     weights = np.asarray(body.weights, np.float32)[flesh.vertex[lay.order]]
     f32 = lambda a: jnp.asarray(np.asarray(a, np.float32))  # noqa: E731
+    depth = flesh.thickness[flesh.vertex[lay.order[: int(lay.free.sum())]]]
+    reach = config.reach * depth if config.reach > 0 else np.full(len(depth), 1e3)
+    inner = inv[flesh.vertex[lay.order[: len(depth)]] + config.layers * body.num_vertices] - len(depth)
     return Shape(sys, f32(flesh.nodes[lay.order]), f32(weights), jnp.asarray(inv[: body.num_vertices]),
-                 f32(lay.free[: body.num_vertices]))
+                 f32(lay.free[: body.num_vertices]), f32(reach), jnp.asarray(inner.astype(np.int32)))
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -208,9 +219,14 @@ def shape_arrays(body, beta, params: TissueParams, lay: Layout, regions: Regions
 class State(NamedTuple):
     """Scan carry: x, v (n_f, 3, N) free nodes; xk (n_k, 3, N) kinematic nodes; xhat (n_f, 3, N) skinned
     positions of the free nodes; G (K, 3, 3, N), t (K, 3, N) the last frame's joint transforms; frame ();
-    bad_frame (N,) first blow-up frame (-1 = fine); inverted (N,) tet-frames with det F <= 0; min_det (N,);
-    volume_change (G, N) max |V_region / V_rest - 1| over frames; peak (N,) max skin |x - x^|, m;
-    rot (T, 3, 3, N) the tets' rotations (the PD local step's warm start)."""
+    bad_frame (N,) first blow-up frame (-1 = fine); inverted (N,) tet-frames with det F <= 0 where the
+    skinning alone leaves det > 0 (the simulator's own inversions); skin_inverted (N,) tet-frames that the
+    skinning itself inverts (LBS creases; their free nodes are pinned to the skinning); min_det (N,);
+    volume_change (G, N) max |V_region / V_rest - 1| over frames, skin_volume_change (G, N) the same
+    under pure skinning (what LBS alone does to the flesh), excess_volume_change (G, N) max |V_region /
+    V_skinned - 1| (the material's own change); peak (N,) max skin |x - x^|, m;
+    rot (T, 3, 3, N) the tets' rotations (the PD local step's warm start); length (N,) frames of each
+    sequence, lead-in included (the statistics skip the padding after it)."""
 
     x: jax.Array
     v: jax.Array
@@ -221,10 +237,14 @@ class State(NamedTuple):
     frame: jax.Array
     bad_frame: jax.Array
     inverted: jax.Array
+    skin_inverted: jax.Array
     min_det: jax.Array
     volume_change: jax.Array
+    skin_volume_change: jax.Array
+    excess_volume_change: jax.Array
     peak: jax.Array
     rot: jax.Array
+    length: jax.Array
 
 
 def _blend(weights, G, t):
@@ -246,6 +266,20 @@ def _skinned(shape: Shape, G, t):
     return a, _apply(a, shape.rest) + b
 
 
+def _skinned_det(shape: Shape, xh):
+    """det F (T, N) of every kept tet under pure skinning (xh (n, 3, N), all nodes in solver order)."""
+    return pd.det3(pd.deformation(xh[shape.sys.tets], shape.sys.grad))
+
+
+def _pin(cfg: VolumeConfig, shape: Shape, j_hat):
+    """(n_f, N) how far each free node follows its skinning this step: 1 on a tet whose skinned volume ratio
+    is at most cfg.crease, 0 from cfg.crease + 0.3 (the ramp keeps the switch smooth in time)."""
+    nf = shape.sys.mass.shape[0]
+    per_tet = jnp.clip((cfg.crease + 0.3 - j_hat) / 0.3, 0.0, 1.0)
+    pad = jnp.concatenate([per_tet, jnp.zeros((1,) + per_tet.shape[1:], per_tet.dtype)])
+    return jnp.max(pad[shape.sys.node_tets[:nf]], axis=1)
+
+
 def _frame(cfg: VolumeConfig, shape: Shape, state: State, inputs):
     G, t = inputs  # (K, 3, 3, N), (K, 3, N) of the new frame
     par = cfg.params()
@@ -261,7 +295,11 @@ def _frame(cfg: VolumeConfig, shape: Shape, state: State, inputs):
         a_ext = jnp.zeros_like(x)
         if cfg.gravity:
             a_ext = g[None, :, None] - jnp.einsum("nijk,j->nik", a[:nf], g)
-        x, v, j, rot = pd.step(shape.sys, par, x, v, xk, xk_new, (xhat_new - xhat) / h, a_ext, rot)
+        pin = _pin(cfg, shape, _skinned_det(shape, xh)) if cfg.crease > 0 else jnp.zeros(x.shape[::2], x.dtype)
+        axis = xhat_new - xk_new[shape.inner]  # from the inner surface out to the skinned node
+        depth = jnp.sqrt(jnp.sum(axis * axis, axis=1))
+        hold = (xhat_new, pin, shape.reach, axis / jnp.maximum(depth, 1e-9)[:, None, :], depth)
+        x, v, j, rot = pd.step(shape.sys, par, x, v, xk, xk_new, (xhat_new - xhat) / h, a_ext, rot, hold)
         return x, v, xk_new, xhat_new, j, rot
 
     j0 = jnp.ones((shape.sys.tets.shape[0], state.x.shape[-1]), jnp.float32)
@@ -271,22 +309,39 @@ def _frame(cfg: VolumeConfig, shape: Shape, state: State, inputs):
     skin = x_all[shape.skin]
     u = skin - xh[shape.skin]
     a_skin = a[shape.skin]
+    j_hat = _skinned_det(shape, xh)
     # Delta = A^-1 u = cof(A)^T u / det A (closed form); exactly 0 on kinematic skin.
     delta = jnp.einsum("njik,njk->nik", pd.cofactor(a_skin), u) / pd.det3(a_skin)[:, None, :]
     delta = delta * shape.skin_free[:, None, None]
     sys = shape.sys
     onehot = jax.nn.one_hot(sys.group, sys.group_volume.shape[0], dtype=jnp.float32).T  # (G, T)
     vol_rest = jnp.maximum(sys.group_volume, 1e-30)[:, None]
-    tet_vol = jnp.einsum("gt,t,tk->gk", onehot, sys.volume, j)
-    change = jnp.where(sys.group_volume[:, None] > 0, jnp.abs(tet_vol / vol_rest - 1.0), 0.0)
+    def region(det):  # (G, N) region volumes
+        return jnp.einsum("gt,t,tk->gk", onehot, sys.volume, det)
+
+    def change_of(vol, ref):  # (G, N) |V / V_ref - 1|
+        return jnp.where(sys.group_volume[:, None] > 0, jnp.abs(vol / jnp.maximum(ref, 1e-30) - 1.0), 0.0)
+
+    v_sim, v_skin = region(j), region(j_hat)
+
     speed2 = jnp.max(jnp.sum(v * v, axis=1), axis=0)  # (N,)
     finite = jnp.isfinite(speed2) & jnp.all(jnp.isfinite(delta), axis=(0, 1))
     bad = ~finite | (speed2 > cfg.max_speed ** 2)
     first = bad & (state.bad_frame < 0)
+    # Bookkeeping over the output frames only: the lead-in's point-reflected poses bend joints past
+    # their range (hyperextended knees), where the skinning alone inverts ~1,000 tets (measured).
+    # and not in the padding after a sequence's end (its frozen last pose is a sudden stop).
+    live = (state.frame + 1 >= cfg.burn_in) & (state.frame + 1 < state.length)  # (N,)
+    count = lambda c: jnp.where(live, jnp.sum(c, axis=0, dtype=jnp.int32), 0)  # noqa: E731
+    during = lambda new, old: jnp.where(live, new, old)  # noqa: E731
     new = State(x, v, xk, xhat, G, t, state.frame + 1, jnp.where(first, state.frame, state.bad_frame),
-                state.inverted + jnp.sum(j <= 0, axis=0, dtype=jnp.int32), jnp.minimum(state.min_det, jnp.min(j, 0)),
-                jnp.maximum(state.volume_change, change),
-                jnp.maximum(state.peak, jnp.sqrt(jnp.max(jnp.sum(u * u, axis=1), axis=0))), rot)
+                state.inverted + count((j <= 0) & (j_hat > 0)), state.skin_inverted + count(j_hat <= 0),
+                during(jnp.minimum(state.min_det, jnp.min(j, 0)), state.min_det),
+                during(jnp.maximum(state.volume_change, change_of(v_sim, vol_rest)), state.volume_change),
+                during(jnp.maximum(state.skin_volume_change, change_of(v_skin, vol_rest)), state.skin_volume_change),
+                during(jnp.maximum(state.excess_volume_change, change_of(v_sim, v_skin)), state.excess_volume_change),
+                during(jnp.maximum(state.peak, jnp.sqrt(jnp.max(jnp.sum(u * u, axis=1), axis=0))), state.peak), rot,
+                state.length)
     return new, (skin, delta)
 
 
@@ -296,7 +351,7 @@ def _run_chunk(cfg: VolumeConfig, shape: Shape, state: State, inputs):
 
 
 @functools.partial(jax.jit, static_argnames=("cfg",))
-def _start(cfg: VolumeConfig, shape: Shape, G0, t0, G1, t1) -> State:
+def _start(cfg: VolumeConfig, shape: Shape, G0, t0, G1, t1, length) -> State:
     """Every node on its skinned position at frame 0, moving with the skinned velocity (frame 0 -> 1)."""
     nf = shape.sys.mass.shape[0]
     _, x0 = _skinned(shape, G0, t0)
@@ -305,8 +360,10 @@ def _start(cfg: VolumeConfig, shape: Shape, G0, t0, G1, t1) -> State:
     zi = jnp.zeros((n,), jnp.int32)
     rot = pd.start_rotation(pd.deformation(x0[shape.sys.tets], shape.sys.grad))
     return State(x0[:nf], (x1[:nf] - x0[:nf]) * cfg.fps, x0[nf:], x0[:nf], G0, t0, jnp.zeros((), jnp.int32),
-                 zi - 1, zi, jnp.ones((n,), jnp.float32), jnp.zeros((shape.sys.group_volume.shape[0], n), jnp.float32),
-                 jnp.zeros((n,), jnp.float32), rot)
+                 zi - 1, zi, zi, jnp.ones((n,), jnp.float32), jnp.zeros((shape.sys.group_volume.shape[0], n), jnp.float32),
+                 jnp.zeros((shape.sys.group_volume.shape[0], n), jnp.float32),
+                 jnp.zeros((shape.sys.group_volume.shape[0], n), jnp.float32),
+                 jnp.zeros((n,), jnp.float32), rot, length)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -387,7 +444,8 @@ class VolumeSimulator:
         pad = lambda a: np.concatenate([a, np.repeat(a[-1:], t_pad - len(a), 0)])  # noqa: E731
         G = np.stack([pad(m[0]) for m in motions], -1).astype(np.float32)  # (T, K, 3, 3, N)
         t = np.stack([pad(m[1]) for m in motions], -1).astype(np.float32)
-        state = _start(cfg, shape, jnp.asarray(G[0]), jnp.asarray(t[0]), jnp.asarray(G[1]), jnp.asarray(t[1]))
+        state = _start(cfg, shape, jnp.asarray(G[0]), jnp.asarray(t[0]), jnp.asarray(G[1]), jnp.asarray(t[1]),
+                       jnp.asarray(np.array([len(m[0]) for m in motions], np.int32)))
         burn = cfg.burn_in
         for k0 in range(1, t_pad, c):
             state, (x, delta) = _run_chunk(cfg, shape, state, (jnp.asarray(G[k0:k0 + c]), jnp.asarray(t[k0:k0 + c])))
@@ -400,29 +458,21 @@ class VolumeSimulator:
                 raise NumericalError(f"volume simulation blew up in sequence {items[j][1].name} at frame {frame}: "
                                      f"non-finite or |v| > {cfg.max_speed} m/s; raise substeps / iterations or "
                                      "check the motion")
-            x, delta = np.asarray(x), np.asarray(delta)
-            for j, (job_id, _) in enumerate(items):
-                lo, hi = max(k0, burn), min(k0 + c, lengths[j])
-                if hi > lo:
-                    yield Chunk(job_id, lo - burn, np.ascontiguousarray(x[lo - k0:hi - k0, ..., j]),
-                                np.ascontiguousarray(delta[lo - k0:hi - k0, ..., j]))
-        vol = np.asarray(state.volume_change)
+            yield from chunks_of(items, np.asarray(x), np.asarray(delta), k0, lengths, burn)
+        vol, skin_vol = np.asarray(state.volume_change), np.asarray(state.skin_volume_change)
+        excess = np.asarray(state.excess_volume_change)
         names = self.regions.names
+        groups = [g for g in range(len(names)) if float(np.asarray(shape.sys.group_volume)[g]) > 0]
         for j, (job_id, _) in enumerate(items):
             yield Done(job_id, {"frames": lengths[j] - burn, "substeps": cfg.substeps, "iterations": cfg.iterations,
                                 "inverted_tet_frames": int(np.asarray(state.inverted)[j]),
+                                "skinning_inverted_tet_frames": int(np.asarray(state.skin_inverted)[j]),
                                 "min_det": float(np.asarray(state.min_det)[j]),
                                 "peak_displacement_m": float(np.asarray(state.peak)[j]),
-                                "volume_change": {names[g]: float(vol[g, j]) for g in range(len(names))
-                                                  if float(np.asarray(shape.sys.group_volume)[g]) > 0}})
+                                "volume_change": {names[g]: float(vol[g, j]) for g in groups},
+                                "skinning_volume_change": {names[g]: float(skin_vol[g, j]) for g in groups},
+                                "excess_volume_change": {names[g]: float(excess[g, j]) for g in groups}})
 
-    def simulate_one(self, job: Job):
-        """One sequence as whole arrays: (vertices (T, V, 3), offsets (T, V, 3), stats)."""
-        vs, ds, stats = [], [], {}
-        for ev in self.stream([job]):
-            if isinstance(ev, Chunk):
-                vs.append(ev.vertices)
-                ds.append(ev.offsets)
-            else:
-                stats = ev.stats
-        return np.concatenate(vs), np.concatenate(ds), stats
+    def simulate_one(self, job: Job) -> SimResult:
+        """One sequence as whole arrays: SimResult (vertices (T, V, 3), offsets (T, V, 3), stats)."""
+        return collect(self.stream([job]), 1, self.body.num_vertices)[0]
