@@ -275,9 +275,9 @@ def project(x, hold):
     """The position constraints after a global solve, hold = (x^ (n_f, 3, N) skinned positions, pin (n_f, N)
     in [0, 1], reach (n_f,) m, normal (n_f, 3, N) unit skinned normals, depth (n_f, N) m), in this order:
     inner-body contact d.n >= -depth / 2 for d = x - x^ (a node may sink at most half-way to the inner
-    surface it hangs on: the bone / muscle under the fat; without it running crushed the breast tets,
-    measured); the strain limit |d| <= reach (about one tissue depth); the pin x <- x^ + (1 - pin) d (1 =
-    kinematic this step: the node sits on a tet that the skinning itself crushes)."""
+    surface it hangs on: the bone / muscle under the fat); the strain limit |d| <= reach (about one tissue
+    depth); the pin x <- x^ + (1 - pin) d (1 = kinematic this step: the node sits on a tet that the
+    skinning itself crushes)."""
     if hold is None:
         return x
     target, pin, reach, normal, depth = hold
@@ -317,8 +317,8 @@ def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r, hold=None):
     def body(k, carry):
         xf, x_prev, omega, rot = carry
         q, _, rot = local_targets(sys, par, jnp.concatenate([xf, xk_new]), rot)
-        x_hat = project(_solve(sys, b + node_forces(sys, [[q[i][j] + const[i][j] for j in range(3)] for i in range(3)])),
-                        hold)
+        force = node_forces(sys, [[q[i][j] + const[i][j] for j in range(3)] for i in range(3)])
+        x_hat = project(_solve(sys, b + force), hold)
         if rho <= 0:
             return x_hat, xf, omega, rot
         omega = jnp.where(k < par.delay, 1.0, jnp.where(k == par.delay, 2.0 / (2.0 - rho * rho),

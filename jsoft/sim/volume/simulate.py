@@ -11,6 +11,11 @@ damping relative to the skinned motion, and gravity in the world frame about the
 a_ext = g - A_i g, so the template (a scan of a standing person, already sagged) is the equilibrium in the
 rest pose, and a posed body (bent forward, lying, arms up) sags by the difference.
 
+Position constraints after every global solve (`pd.project`): inner-body contact (a node sinks at most
+half-way to its inner surface), a reach limit (|x - x^| <= reach x tissue depth) and, decided per step
+from the skinning itself, a pin: the free nodes of a tet that LBS crushes in this step's pose (a crease at
+a bent joint) follow their skinned place, with a ramp so the switch is smooth in time.
+
 Material from the tissue painting (`jsoft.sim.tissue`): a fat layer of thickness h as a shear layer has
 its fundamental mode at f = c_s / (4 h), c_s = sqrt(mu / rho), so each soft vertex's design frequency f and
 thickness h give mu = rho (4 h f)^2; lambda follows from Poisson's ratio. Units: metres, seconds, Pa.
@@ -46,7 +51,8 @@ class VolumeConfig:
     fold: thickness <= fold x the local convex curvature radius; repair: at most this fraction of the soft
     vertices may be made kinematic because a tet under them is inverted or flat at rest (more is an
     InputError); mass_damping alpha 1/s, stiffness_damping beta s: Rayleigh; gamma, chebyshev, average:
-    see `pd.Params` (average = the F-bar volume term, which blew up on the default body: off); gravity: the world-frame term about the rest-pose sag; burn_in: lead-in frames (the
+    see `pd.Params` (average = the F-bar volume term, which blew up on the default body: off); gravity:
+    the world-frame term about the rest-pose sag; burn_in: lead-in frames (the
     motion's point reflection about frame 0, as in the surface model) dropped from the output; chunk:
     frames per compiled scan call; modulus_scale: multiplies mu = rho (4 h f)^2 (calibration: a one-layer
     region is not the infinite shear layer of that formula); max_speed: |v| above this (m/s) or a
@@ -93,14 +99,12 @@ class VolumeConfig:
 class Layout(NamedTuple):
     """Which nodes move, shared by every shape of a body (one compile): free (n,) bool per node of the
     flesh numbering; keep (T,) bool tets with a free node; order (n,) solver order (free first);
-    repaired: soft vertices made kinematic because of a bad rest tet; creased: soft vertices made
-    kinematic because the skinning itself crushes a tet under them in one of the probe poses."""
+    repaired: soft vertices made kinematic because of a bad rest tet."""
 
     free: np.ndarray
     keep: np.ndarray
     order: np.ndarray
     repaired: int
-    creased: int
 
 
 class Shape(NamedTuple):
@@ -129,55 +133,27 @@ def flesh_of(body, beta, params: TissueParams, config: VolumeConfig, name: str) 
                       config.layers, config.fold, name)
 
 
-def crushed(body, beta, flesh: tets.Flesh, keep, poses, limits=(0.3, 3.0)) -> np.ndarray:
-    """(T,) bool: kept tets whose volume ratio under pure skinning leaves `limits` in a probe pose.
-
-    LBS folds the skin in creases (armpit, groin, back of the knee); the inner surface follows it, and a
-    tet whose kinematic base is crushed cannot be held by its free nodes (the PD targets on the far side of
-    the base fling them: measured blow-ups on the default body in a running pose)."""
-    poses = np.asarray(poses, np.float64)
-    g, t = hostmath.joint_affines(body, beta, poses, np.zeros((len(poses), 3)))
-    w = np.asarray(body.weights, np.float64)[flesh.vertex]
-    kt = flesh.tets[keep]
-    bad = np.zeros(len(kt), bool)
-    for k in range(len(poses)):
-        x = np.einsum("nk,kij,nj->ni", w, g[k], flesh.nodes, optimize=True) + w @ t[k]
-        ratio = tets.signed_volumes(x, kt) / flesh.volume[keep]
-        bad |= (ratio < limits[0]) | (ratio > limits[1])
-    out = np.zeros(len(keep), bool)
-    out[np.flatnonzero(keep)[bad]] = True
-    return out
-
-
-def layout(flesh: tets.Flesh, soft, config: VolumeConfig, name: str, body=None, beta=None, poses=None) -> Layout:
+def layout(flesh: tets.Flesh, soft, config: VolumeConfig, name: str) -> Layout:
     """Free nodes (all but the inner layer, under soft vertices) and kept tets. Soft vertices under a tet
-    that is inverted or flat at rest become kinematic (at most `config.repair` of them, else InputError),
-    and so do those under a tet that the skinning crushes in one of the probe `poses` (P, K, 3)."""
+    that is inverted or flat at rest become kinematic (at most `config.repair` of them, else InputError);
+    creases are handled per step (`_pin`)."""
     soft = np.asarray(soft, bool).copy()
     n_soft = max(int(soft.sum()), 1)
     q = tets.quality(flesh)
-    repaired = creased = 0
+    repaired = 0
     for _ in range(8):
         free = soft[flesh.vertex] & (flesh.layer < config.layers)
         keep = free[flesh.tets].any(1)
         bad = keep & ~(q > 0.02)
-        if bad.any():
-            hit = np.unique(flesh.vertex[flesh.tets[bad]])
-            repaired += int(soft[hit].sum())
-            soft[hit] = False
-            if repaired > config.repair * n_soft:
-                tets.check(flesh, keep, name)  # raises the one-line error naming the body and the fix
-            continue
-        if poses is None or not len(poses):
+        if not bad.any():
             break
-        crush = crushed(body, beta, flesh, keep, poses)
-        if not crush.any():
-            break
-        hit = np.unique(flesh.vertex[flesh.tets[crush]])
-        creased += int(soft[hit].sum())
+        hit = np.unique(flesh.vertex[flesh.tets[bad]])
+        repaired += int(soft[hit].sum())
         soft[hit] = False
+        if repaired > config.repair * n_soft:
+            tets.check(flesh, keep, name)  # raises the one-line error naming the body and the fix
     order = np.concatenate([np.flatnonzero(free), np.flatnonzero(~free)]).astype(np.int32)
-    return Layout(free, keep, order, repaired, creased)
+    return Layout(free, keep, order, repaired)
 
 
 def lame(flesh: tets.Flesh, params: TissueParams, lay: Layout, config: VolumeConfig):
@@ -359,11 +335,9 @@ def _start(cfg: VolumeConfig, shape: Shape, G0, t0, G1, t1, length) -> State:
     n = G0.shape[-1]
     zi = jnp.zeros((n,), jnp.int32)
     rot = pd.start_rotation(pd.deformation(x0[shape.sys.tets], shape.sys.grad))
+    zg = jnp.zeros((shape.sys.group_volume.shape[0], n), jnp.float32)
     return State(x0[:nf], (x1[:nf] - x0[:nf]) * cfg.fps, x0[nf:], x0[:nf], G0, t0, jnp.zeros((), jnp.int32),
-                 zi - 1, zi, zi, jnp.ones((n,), jnp.float32), jnp.zeros((shape.sys.group_volume.shape[0], n), jnp.float32),
-                 jnp.zeros((shape.sys.group_volume.shape[0], n), jnp.float32),
-                 jnp.zeros((shape.sys.group_volume.shape[0], n), jnp.float32),
-                 jnp.zeros((n,), jnp.float32), rot, length)
+                 zi - 1, zi, zi, jnp.ones((n,), jnp.float32), zg, zg, zg, jnp.zeros((n,), jnp.float32), rot, length)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -373,15 +347,11 @@ def _start(cfg: VolumeConfig, shape: Shape, G0, t0, G1, t1, length) -> State:
 class VolumeSimulator:
     """Batches of sequences on one body; sequences of one shape share one prefactored global matrix.
 
-        sim = VolumeSimulator(body, VolumeConfig(), batch=8, poses=probe_poses)
+        sim = VolumeSimulator(body, VolumeConfig(), batch=8)
         for event in sim.stream(jobs): ...     # jsoft.sim.simulator Chunk / Done events, as the surface model
-
-    poses: probe poses (P, K, 3) (e.g. every 10th frame of the dataset's motions): soft vertices under a
-    tet that the skinning crushes in one of them are made kinematic (`crushed`), once for the body.
     """
 
-    def __init__(self, body, config: VolumeConfig = VolumeConfig(), batch: int = 8, regions: Regions | None = None,
-                 poses=None):
+    def __init__(self, body, config: VolumeConfig = VolumeConfig(), batch: int = 8, regions: Regions | None = None):
         if config.burn_in < 1:
             raise InputError(None, f"burn_in = {config.burn_in}", "burn_in >= 1 (frame 0 is the start state)")
         if has_pose_correctives(body):
@@ -395,8 +365,7 @@ class VolumeSimulator:
         self._stats = population_stats(body)
         zero = np.zeros(body.num_betas)
         mean = self.tissue(zero)
-        self.layout = layout(flesh_of(body, zero, mean, config, self.name), mean.soft, config, self.name, body, zero,
-                             poses)
+        self.layout = layout(flesh_of(body, zero, mean, config, self.name), mean.soft, config, self.name)
         self._shapes: dict[bytes, Shape] = {}
 
     def tissue(self, beta) -> TissueParams:
