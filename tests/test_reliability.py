@@ -65,7 +65,7 @@ def _cli_cases(tmp: Path) -> dict:
         "binary garbage in config": (["pose", "--config", str(tmp / "flipped.yaml"), "--out", out], "not UTF-8"),
         "truncated SMPL pickle": (["pose", "--config", str(tmp / "bad_body.yaml"), "--out", out], "cut.pkl: not a readable SMPL pickle"),
         "truncated BVH": (["motion", "--clip", str(tmp / "cut.bvh.gz"), "--out", out], "cut.bvh.gz: damaged gzip data"),
-        "AMASS of the wrong width": (["motion", "--clip", str(tmp / "seq_poses.npz"), "--out", out], "poses has 150 columns"),
+        "AMASS of the wrong width": (["motion", "--clip", str(tmp / "seq_poses.npz"), "--out", out], "poses has shape (5, 150)"),
         "corrupted model": (["export", "--run", str(run), "--motion", str(SHIPPED_CLIPS / "02_01.bvh.gz"), "--out", out],
                             "checksum mismatch"),
         "stage before its input stage": (["regress", "--config", quick, "--out", str(order)],
