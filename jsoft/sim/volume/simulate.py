@@ -50,7 +50,8 @@ class VolumeConfig:
     min_thickness: the flesh under stiff skin, m (kinematic there, but the tets keep the layer closed);
     fold: thickness <= fold x the local convex curvature radius; repair: at most this fraction of the soft
     vertices may be made kinematic because a tet under them is inverted or flat at rest (more is an
-    InputError); mass_damping alpha 1/s, stiffness_damping beta s: Rayleigh; gamma, chebyshev, average:
+    InputError); mass_damping alpha 1/s (15: zeta 0.24 at 5 Hz; it halves the substep sensitivity of
+    implicit Euler's own damping, measured), stiffness_damping beta s: Rayleigh; gamma, chebyshev, average:
     see `pd.Params` (average = the F-bar volume term, which blew up on the default body: off); gravity:
     the world-frame term about the rest-pose sag; burn_in: lead-in frames (the
     motion's point reflection about frame 0, as in the surface model) dropped from the output; chunk:
@@ -71,10 +72,10 @@ class VolumeConfig:
     min_thickness: float = 0.004
     fold: float = 0.5
     repair: float = 0.02
-    mass_damping: float = 0.0
+    mass_damping: float = 15.0
     stiffness_damping: float = 0.0
     gamma: float = 1.0 / 3.0
-    chebyshev: float = 0.0
+    chebyshev: float = 0.8
     average: bool = False
     gravity: bool = True
     burn_in: int = 30
