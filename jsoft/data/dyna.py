@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from jsoft.data import names as seqnames
 from jsoft.errors import InputError, describe
 
 # File names seen in the wild for the same layout; any of them is accepted.
@@ -44,7 +45,6 @@ DYNA_SEQUENCES = ("hips", "knees", "light_hopping_stiff", "light_hopping_loose",
 # DFAUST's registrations: the same subjects (50002 ... 50027) and motions, two more motions.
 DFAUST_SUBJECTS = tuple(sorted(DYNA_FEMALE + DYNA_MALE))
 DFAUST_SEQUENCES = DYNA_SEQUENCES + ("personal_move", "running_on_spot_bugfix")
-_NAME = re.compile(r"^(?P<subject>[^_]+)_(?P<sequence>.+)$")
 # What h5py and the HDF5 library raise on damaged files, depending on where the damage sits.
 _H5_ERRORS = (OSError, KeyError, RuntimeError, ValueError, TypeError, AttributeError, IndexError)
 
@@ -53,6 +53,15 @@ def _h5py():
     import h5py
 
     return h5py
+
+
+def _is_name(key: str) -> bool:
+    """True for a '<subject>_<sequence>' key (`jsoft.data.names.split` parses it)."""
+    try:
+        seqnames.split(key)
+    except ValueError:
+        return False
+    return True
 
 
 def find_dyna_files(folder) -> list[Path]:
@@ -127,7 +136,7 @@ class DynaFile:
             raise InputError(where, f"its 'faces' differ from those of {self.paths[0]}", "one mesh topology in a folder")
         self.faces = faces
         for k in keys:
-            if k == "faces" or not _NAME.match(k):
+            if k == "faces" or not _is_name(k):
                 continue
             if k in self._where:
                 raise InputError(where, f"sequence '{k}' is also in {self.paths[self._where[k]]}", "each sequence in one file")
@@ -152,10 +161,10 @@ class DynaFile:
 
     @property
     def subjects(self) -> list[str]:
-        return sorted({_NAME.match(n)["subject"] for n in self.names})
+        return sorted({seqnames.subject_of(n) for n in self.names})
 
     def sequences_of(self, subject: str) -> list[str]:
-        return [n for n in self.names if _NAME.match(n)["subject"] == subject]
+        return [n for n in self.names if seqnames.subject_of(n) == subject]
 
     def _dataset(self, name: str):
         if name not in self._where:
@@ -211,7 +220,7 @@ def write_dyna(path, sequences, faces) -> None:
         with h5py.File(tmp, "w") as f:
             f.create_dataset("faces", data=np.asarray(faces, np.int32))
             for name, verts in sequences.items():
-                if not _NAME.match(name) or name == "faces":
+                if not _is_name(name) or name == "faces":
                     raise ValueError(f"sequence name {name!r} is not '<subject>_<sequence>'")
                 v = np.asarray(verts() if callable(verts) else verts, np.float32)
                 if v.ndim != 3 or v.shape[-1] != 3:

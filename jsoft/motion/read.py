@@ -52,8 +52,8 @@ def read_motion(path, body, beta=None, fps: float = PIPELINE_FPS, max_frames: in
     if is_bvh(path):
         theta, trans, src_fps = retarget(load_bvh(path), body, beta)
     elif path.suffix.lower() == ".npz":
-        arrays = read_npz(path, "a motion .npz")
-        if {"theta", "trans", "fps"} <= set(arrays):
+        arrays = read_npz(path, "a motion .npz", keys=("theta", "trans", "fps"))  # not an AMASS file's arrays
+        if len(arrays) == 3:
             theta, trans, src_fps = arrays["theta"], arrays["trans"], float(arrays["fps"])
         else:
             theta, trans, src_fps = retarget(load_for_body(path, body), body, beta)

@@ -51,7 +51,11 @@ def clip_files(folder, names=None, suffixes=BVH_SUFFIXES) -> list[Path]:
     files = sorted(p for p in folder.iterdir() if p.name.lower().endswith(tuple(suffixes)) and p.is_file())
     if not names:
         return files
-    by_name = {clip_name(p): p for p in files}
+    return _named(folder, {clip_name(p): p for p in files}, names, suffixes)
+
+
+def _named(folder: Path, by_name: dict[str, Path], names, suffixes) -> list[Path]:
+    """The files of `names` in that order, from {clip name: file}; InputError naming the missing ones."""
     missing = [n for n in names if n not in by_name]
     if missing:
         raise InputError(folder, f"no clip named {', '.join(missing)}",
@@ -71,19 +75,15 @@ def motion_files(folder, names=None) -> list[Path]:
     folder = Path(folder)
     if not folder.is_dir():
         raise InputError(folder, "no such folder", "a folder of motion clips")
-    found = clip_files(folder) + npz_motion_files(folder)
     by_name: dict[str, Path] = {}
-    for p in found:
-        if clip_name(p) in by_name:
-            raise InputError(p, f"clip name {clip_name(p)!r} is also {by_name[clip_name(p)]}", "one file per clip name")
-        by_name[clip_name(p)] = p
+    for p in clip_files(folder) + npz_motion_files(folder):
+        name = clip_name(p)
+        if name in by_name:
+            raise InputError(p, f"clip name {name!r} is also {by_name[name]}", "one file per clip name")
+        by_name[name] = p
     if not names:
         return [by_name[n] for n in sorted(by_name)]
-    missing = [n for n in names if n not in by_name]
-    if missing:
-        raise InputError(folder, f"no clip named {', '.join(missing)}",
-                         f"names of .bvh / .bvh.gz / .npz files in the folder, e.g. {', '.join(list(by_name)[:4])}")
-    return [by_name[n] for n in names]
+    return _named(folder, by_name, names, CLIP_SUFFIXES)
 
 
 def clips_folder(folder=None, suffixes=BVH_SUFFIXES) -> Path:
