@@ -20,7 +20,7 @@ import numpy as np
 
 import jsoft
 from jsoft.bench.machine import memory_bandwidth_gb_per_s, peak_rss_mb
-from jsoft.bench.model import decoder_last_layer, frame_inputs
+from jsoft.bench.model import frame_inputs
 from jsoft.bench.peer import peer_thunks
 from jsoft.bench.targets import PAPER_MS, TARGETS, target
 from jsoft.bench.timing import blocking, compile_fn, interleaved, streaming, time_with_faults
@@ -190,7 +190,7 @@ def bench_inference(params: dict, *, rounds: int = 30, avatars=(1, 16, 256), fra
     out["batched"] = detail
 
     # Limits: what bounds the one-avatar frame and the decoder.
-    w = decoder_last_layer(params)
+    w = soft_ae.last_layer(params["soft_ae"])
     p_dim, d_out = int(w.shape[0]), int(w.shape[1])
     mv = interleaved({"matvec": blocking(jax.jit(lambda y, w: y @ w), jnp.ones((p_dim,)), w)}, rounds=rounds)["matvec"]
     mv_flops, mv_bytes = 2.0 * p_dim * d_out, 4.0 * (p_dim * d_out + p_dim + d_out)

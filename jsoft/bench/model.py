@@ -15,6 +15,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+import jsoft
+from jsoft.models import pose_ae, regressor, soft_ae
+
 
 class ModelSizes(NamedTuple):
     """Network sizes for a built (untrained) model; the defaults are the networks' default configs."""
@@ -56,9 +59,6 @@ def build_model(body, sizes: ModelSizes = ModelSizes(), seed: int = 0,
     normalisation statistics. Untrained: the values do not change the speed. `progress` hears of
     each network (a minute in all on a loaded 2-core CPU).
     """
-    import jsoft
-    from jsoft.models import pose_ae, regressor, soft_ae
-
     rng = np.random.default_rng(seed)
     k_pose, k_soft, k_reg = jax.random.split(jax.random.PRNGKey(seed), 3)
     k, b, v = body.num_joints, body.num_betas, body.num_vertices
@@ -95,8 +95,6 @@ def build_model(body, sizes: ModelSizes = ModelSizes(), seed: int = 0,
 def load_model(run: str | os.PathLike | None, body, sizes: ModelSizes = ModelSizes(),
                progress: Callable[[str], None] = print) -> tuple[dict, dict]:
     """(params, description): RUN/model.msgpack when it exists, else a model built by `build_model`."""
-    import jsoft
-
     if run is not None:
         path = Path(run) / "model.msgpack" if Path(run).is_dir() else Path(run)
         if path.is_file():
@@ -111,12 +109,10 @@ def load_model(run: str | os.PathLike | None, body, sizes: ModelSizes = ModelSiz
 
 def model_summary(params: dict) -> dict:
     """Sizes that set the cost: parameter counts per network and the decoder's last layer."""
-    from jsoft.models import pose_ae, regressor, soft_ae
-
     count = {k: int(sum(np.size(x) for x in jax.tree_util.tree_leaves(v))) for k, v in params.items()}
     weights = {k: int(sum(np.size(x) * np.dtype(x.dtype).itemsize for x in jax.tree_util.tree_leaves(v)))
                for k, v in params.items()}
-    shape = [int(s) for s in decoder_last_layer(params).shape]
+    shape = [int(s) for s in soft_ae.last_layer(params["soft_ae"]).shape]
     return {"params": count, "param_bytes": weights, "vertices": soft_ae.num_vertices(params["soft_ae"]),
             "soft_latent": soft_ae.latent_size(params["soft_ae"]),
             "state_size": regressor.state_size(params["regressor"]), "ar_order": regressor.ar_order(params["regressor"]),
@@ -125,17 +121,8 @@ def model_summary(params: dict) -> dict:
             "decoder_last_layer": {"shape": shape, "mb_float32": shape[0] * shape[1] * 4 / 1e6}}
 
 
-def decoder_last_layer(params: dict):
-    """The weight of the soft-tissue decoder's one big matmul: (P, 3V), or (P + 1, 3V) folded for inference."""
-    from jsoft.models import soft_ae
-
-    return soft_ae.last_layer(params["soft_ae"])
-
-
 def frame_inputs(params: dict, n: int | None, seed: int = 0):
     """theta_t, trans_t, beta, gamma_t for n avatars (None = one, unbatched)."""
-    from jsoft.models import pose_ae, regressor
-
     k = pose_ae.num_joints(params["pose_ae"])
     b = regressor.num_betas(params["regressor"])
     d = regressor.gamma_size(params["regressor"])
