@@ -103,6 +103,8 @@ def validate_dataset(run_dir, body, splits: dict, config=None, out_dir=None, plo
     tgt = report["targets"]
     soft_names = [n for n in regions.names if n != R.STIFF]
     pose = jax.jit(lambda b, th, tr: skin(body, b, th, tr))
+    pose_offsets = jax.jit(lambda b, th, tr, o: skin(body, b, th, tr, o))
+    soft_mask = regions.label != regions.index(R.STIFF)
 
     # -- 1. the dataset itself -------------------------------------------------------------------
     progress("validate: reading the dataset")
@@ -112,6 +114,7 @@ def validate_dataset(run_dir, body, splits: dict, config=None, out_dir=None, plo
     strain = []
     by_subject: dict = {}
     whole_body = []
+    linearity_inputs = {}  # name -> soft offsets, motion features, phi (the AR(2) fit below)
     with DynaFile(h5) as f:
         for name in names:
             t = read_truth(run_dir, name)
@@ -129,18 +132,19 @@ def validate_dataset(run_dir, body, splits: dict, config=None, out_dir=None, plo
             if average:
                 whole_body.append(float(mag.mean()))
             if cat in ("walk", "run"):
-                soft = regions.label != regions.index(R.STIFF)
-                fr, pw = spectrum(u[:, soft], fps)
+                fr, pw = spectrum(u[:, soft_mask], fps)
                 spectra.setdefault(cat, []).append(pw.reshape(len(fr), -1).sum(1))
                 spectra.setdefault("freqs", fr)
             if len(strain) < 4:  # round trip on a few sequences: LBS(v + Delta) = x
-                posed = np.asarray(jax.jit(lambda b, th, tr, o: skin(body, b, th, tr, o))(t["beta"], t["theta"], t["trans"], t["offsets"]))
+                posed = np.asarray(pose_offsets(t["beta"], t["theta"], t["trans"], t["offsets"]))
                 round_trip = max(round_trip, 1000.0 * float(np.abs(posed - verts).max()))
             if "strain_limit_fraction" in t:
                 strain.append(float(t["strain_limit_fraction"]))
             else:
                 strain.append(float("nan"))
             by_subject.setdefault(subject, []).append(name)
+            linearity_inputs[name] = (np.asarray(t["offsets"][:, soft_mask], np.float32),
+                                      motion_features(t["theta"], t["trans"], fps), phi)
     ds = report["dataset"]
     for cat in ("walk", "run"):
         rows = [r for r in per_cat[cat] if r["average"]] or per_cat[cat]
@@ -184,20 +188,19 @@ def validate_dataset(run_dir, body, splits: dict, config=None, out_dir=None, plo
     # Linearity index: the Dyna-style AR(2) baseline (PCA of the offsets, motion inputs, coefficients
     # linear in phi) fitted in-sample on the whole dataset; also per subject (no phi terms).
     progress("validate: linearity index (AR(2) in-sample)")
-    soft_mask = regions.label != regions.index(R.STIFF)
     offs, feats, phis, owner = [], [], [], []
     for subject, seqs in sorted(by_subject.items()):
         for name in seqs:
-            t = read_truth(run_dir, name)
-            offs.append(np.asarray(t["offsets"][:, soft_mask], np.float32))
-            feats.append(motion_features(t["theta"], t["trans"], fps))
-            phis.append(float(R.fatness(body, t["beta"], stats)))
+            o, feat, phi = linearity_inputs[name]
+            offs.append(o)
+            feats.append(feat)
+            phis.append(phi)
             owner.append(subject)
     every = np.ones(int(soft_mask.sum()), bool)
     joint = ar2_residual_fast(offs, feats, every, phis=phis)
     lin = {s: ar2_residual_fast([o for o, w in zip(offs, owner) if w == s], [f for f, w in zip(feats, owner) if w == s], every)
            for s in sorted(by_subject)}
-    del offs
+    del offs, linearity_inputs
     ds["linearity_dyna_style"] = joint
     ds["linearity_per_subject"] = lin
     lin_mean = float(joint["residual"])

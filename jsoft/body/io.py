@@ -17,7 +17,7 @@ import re
 
 import numpy as np
 
-from jsoft.body.model import Body, make_meta, to_numpy
+from jsoft.body.model import Body, make_meta, mirror_joint_map, to_numpy
 from jsoft.body.smpl_pickle import SKIPPED, plain, read_pickle
 from jsoft.errors import InputError, describe
 from jsoft.files import open_npz, read_bytes, save_npz
@@ -176,11 +176,6 @@ def _optional(path, d, key, ndim, dtype):
         return None
 
 
-def _mirror_joints(names: tuple[str, ...]) -> np.ndarray:
-    swap = [n.replace("left_", "@").replace("right_", "left_").replace("@", "right_") for n in names]
-    return np.asarray([names.index(n) for n in swap], np.int32)
-
-
 def _from_smpl_dict(d: dict, path, source: str, skipped: tuple[str, ...] = ()) -> Body:
     """A body from an SMPL-family model's raw values; only the keys a body uses are converted."""
     d = {**{_ALIASES[k]: v for k, v in d.items() if k in _ALIASES}, **d}  # a real key wins over its alias
@@ -237,7 +232,7 @@ def _from_smpl_dict(d: dict, path, source: str, skipped: tuple[str, ...] = ()) -
     body = Body(
         template=template, faces=faces.astype(np.int32), shapedirs=shapedirs, posedirs=posedirs,
         j_template=j_template, j_shapedirs=j_shapedirs, weights=weights, mirror_vertices=mirror,
-        mirror_joints=None if family is None else _mirror_joints(names), tpose=None, exprdirs=exprdirs,
+        mirror_joints=None if family is None else mirror_joint_map(names), tpose=None, exprdirs=exprdirs,
         j_exprdirs=j_exprdirs,
         parents=tuple(int(p) for p in parents), joint_names=names, meta=make_meta(info),
     )

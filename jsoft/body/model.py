@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 from typing import Any
 
 import jax
@@ -133,3 +134,30 @@ def kinematic_levels(parents: tuple[int, ...]) -> tuple[tuple[int, ...], ...]:
 def to_numpy(body: Body) -> Body:
     """A copy of the body with every array as a NumPy array (for saving and for host-side checks)."""
     return jax.tree_util.tree_map(np.asarray, body)
+
+
+# Name pairs: prefixes / infixes that mark a side, tried in order.
+_SIDE_PATTERNS = (("Left", "Right"), ("left", "right"), ("LEFT", "RIGHT"), ("L_", "R_"), ("l_", "r_"), ("_l", "_r"), ("_L", "_R"))
+
+
+def mirror_joint_map(joint_names) -> np.ndarray:
+    """(K,) int32 index of each joint's mirror found from names (Left<->Right, left_<->right_, L<->R
+    before a capital as in CMU's LHipJoint / RThumb); joints without a counterpart map to themselves."""
+    names = list(joint_names)
+    index = {n: i for i, n in enumerate(names)}
+    out = np.arange(len(names), dtype=np.int32)
+    for i, n in enumerate(names):
+        cands = []
+        for a, b in _SIDE_PATTERNS:
+            if a in n:
+                cands.append(n.replace(a, b, 1))
+            if b in n:
+                cands.append(n.replace(b, a, 1))
+        m = re.fullmatch(r"([LR])([A-Z].*)", n)
+        if m:
+            cands.append(("R" if m.group(1) == "L" else "L") + m.group(2))
+        for c in cands:
+            if c in index and c != n:
+                out[i] = index[c]
+                break
+    return out

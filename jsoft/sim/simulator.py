@@ -189,6 +189,13 @@ def lowpass_zero_phase(x: np.ndarray, fps: float, band: tuple, pad: int = 32) ->
     return y[p - 2: p + t + 2]
 
 
+def _lead_in_frames(T: int, frames: int) -> np.ndarray:
+    """The source frame k of lead-in frames -frames .. -1 of a T-frame clip (reflected back and forth
+    when the clip is shorter than the lead-in)."""
+    k = np.arange(frames, 0, -1)
+    return (T - 1) - np.abs((k % (2 * (T - 1))) - (T - 1)) if T > 1 else np.zeros_like(k)
+
+
 def lead_in_affines(g, t, frames: int) -> tuple[np.ndarray, np.ndarray]:
     """Prepend the point reflection of a motion about its first frame, joint by joint.
 
@@ -199,12 +206,7 @@ def lead_in_affines(g, t, frames: int) -> tuple[np.ndarray, np.ndarray]:
     """
     if frames <= 0:
         return g, t
-    T = len(g)
-    k = np.arange(frames, 0, -1)
-    if T > 1:  # reflect back and forth when the clip is shorter than the burn-in
-        k = (T - 1) - np.abs((k % (2 * (T - 1))) - (T - 1))
-    else:
-        k = np.zeros_like(k)
+    k = _lead_in_frames(len(g), frames)
     g0, t0 = g[0], t[0]
     gk_t = np.swapaxes(g[k], -1, -2)
     g_pre = np.einsum("kij,nkjl,klm->nkim", g0, gk_t, g0)
@@ -222,9 +224,7 @@ def lead_in(theta, trans, frames: int):
     trans = np.asarray(trans, np.float32)
     if frames <= 0:
         return theta, trans
-    T = len(theta)
-    k = np.arange(frames, 0, -1)
-    k = (T - 1) - np.abs((k % (2 * (T - 1))) - (T - 1)) if T > 1 else np.zeros_like(k)
+    k = _lead_in_frames(len(theta), frames)
     r = hostmath.rodrigues(theta)
     pre = np.einsum("kij,nkjl,klm->nkim", r[0], np.swapaxes(r[k], -1, -2), r[0])
     return (np.concatenate([np.asarray(matrix_to_aa(pre), np.float32), theta]),

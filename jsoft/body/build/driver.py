@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from jsoft.body import hostmath
+from jsoft.body.model import mirror_joint_map
 from jsoft.body.build.assets import DM, N_SKIN, Assets, fetch_wheel, read_base_mesh, vertex_groups
 from jsoft.body.build.mesh import apply_map, decimate_half, mirror_weld, project_to_surface, triangulate
 from jsoft.body.build.rig import CMU_JOINTS, rig_matrices, skin_weights, tpose_rotations
@@ -21,7 +22,6 @@ from jsoft.body.build.shapes import (
     symmetrize,
     target_weights,
 )
-from jsoft.motion.mirror import mirror_joint_map
 
 
 def build_default(wheel_path: str | os.PathLike | None = None, seed: int = 0, n_bodies: int = 600,
