@@ -99,7 +99,7 @@ def score(run, body, models: dict, names, protocol: str) -> dict:
     "frames" (N,), "values": {model: {measure: (S, N)}}}.
     """
     from jsoft.body.regions import paint
-    from jsoft.metrics import sequence_metrics, soft_mask
+    from jsoft.metrics import sequence_metrics, soft_mask, target_measures
     from jsoft.progress import progress_bar
 
     regions = paint(body)
@@ -111,10 +111,11 @@ def score(run, body, models: dict, names, protocol: str) -> dict:
         d = protocol_data(run, name, protocol)
         frames.append(len(d["target"]))
         mask = soft_mask(d["truth"])
+        ref = target_measures(d["target"], mask, FPS)  # shared by every model and seed
         for m, fns in models.items():
             for s, fn in enumerate(fns):
                 row = sequence_metrics(fn(d["theta"], d["trans"], d["beta"]), d["target"], mask, regions.label,
-                                       regions.names, FPS)
+                                       regions.names, FPS, ref)
                 for k, v in row.items():
                     values[m].setdefault(k, np.full((len(fns), len(names)), np.nan))[s, j] = v
     bar.close()

@@ -49,27 +49,40 @@ def band_power(offsets, fps: float, mask=None, bands=BANDS) -> list[float]:
     return [float(total[(freqs >= lo) & (freqs < hi)].sum()) for lo, hi in bands]
 
 
-def sequence_metrics(pred, target, mask, labels, region_names, fps: float) -> dict[str, float]:
+def target_measures(target, mask, fps: float) -> dict:
+    """What `sequence_metrics` needs of a target (T, V, 3) alone, so that the predictions of several models
+    of one target compute it once: the soft vertices, the summed soft truth magnitude (mm), the mean soft
+    vertex speed and the soft-region power per band."""
+    t = np.asarray(target, np.float64)
+    mask = np.asarray(mask, bool)
+    soft = mask if mask.any() else np.ones_like(mask)
+    return {"soft": soft, "magnitude_mm": max(1000.0 * np.linalg.norm(t[:, soft], axis=-1).sum(), 1e-12),
+            "speed_mm_s": offset_speed_mm_s(t, fps, soft), "power": band_power(t, fps, soft)}
+
+
+def sequence_metrics(pred, target, mask, labels, region_names, fps: float,
+                     reference: dict | None = None) -> dict[str, float]:
     """Every per-sequence measure of the evaluation for one prediction (T, V, 3) against its target.
 
     mean_mm: whole-body mean vertex error; soft_mm / soft_p95_mm: mean and 95th percentile over the soft
     vertices (mask (V,)); p95_<region>_mm: 95th percentile of the errors of each region's vertices
     (labels (V,) indices into region_names); relative: summed soft error / summed soft truth magnitude;
     speed_error_mm_s: |mean soft vertex speed of pred - of target|; power_<lo>-<hi>hz: soft-region power of
-    pred / of target in each of BANDS (1 = the truth's power).
+    pred / of target in each of BANDS (1 = the truth's power). reference: `target_measures` of the same
+    target and mask, when already computed.
     """
     p, t = np.asarray(pred, np.float64), np.asarray(target, np.float64)
-    mask = np.asarray(mask, bool)
+    ref = reference or target_measures(t, mask, fps)
+    soft = ref["soft"]
     err = 1000.0 * np.linalg.norm(p - t, axis=-1)  # (T, V) mm
-    soft = mask if mask.any() else np.ones_like(mask)
     out = {"mean_mm": float(err.mean()), "soft_mm": float(err[:, soft].mean()),
            "soft_p95_mm": float(np.percentile(err[:, soft], 95)),
-           "relative": float(err[:, soft].sum() / max(1000.0 * np.linalg.norm(t[:, soft], axis=-1).sum(), 1e-12)),
-           "speed_error_mm_s": abs(offset_speed_mm_s(p, fps, soft) - offset_speed_mm_s(t, fps, soft))}
+           "relative": float(err[:, soft].sum() / ref["magnitude_mm"]),
+           "speed_error_mm_s": abs(offset_speed_mm_s(p, fps, soft) - ref["speed_mm_s"])}
     labels = np.asarray(labels)
     for r, name in enumerate(region_names):
         if (labels == r).any():
             out[f"p95_{name}_mm"] = float(np.percentile(err[:, labels == r], 95))
-    for (lo, hi), pp, tp in zip(BANDS, band_power(p, fps, soft), band_power(t, fps, soft)):
+    for (lo, hi), pp, tp in zip(BANDS, band_power(p, fps, soft), ref["power"]):
         out[f"power_{lo:g}-{hi:g}hz"] = pp / max(tp, 1e-30)
     return out

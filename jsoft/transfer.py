@@ -79,9 +79,10 @@ def train_regressor(records, settings: dict, seed: int, ckpt_dir: Path | None, e
     params = regressor.init(key, config, data["gamma"][valid][None], data["beta"], data["z"][valid][None])
     if config.ar_order:
         params, _ = regressor.init_autoregression(params, data)
+    epochs = epochs or settings["epochs"]
     batch = min(batch_size or settings["batch_size"], len(data["gamma"]))
-    steps = (epochs or settings["epochs"]) * (len(data["gamma"]) // batch)
-    tc = TrainConfig(epochs=epochs or settings["epochs"], batch_size=batch,
+    steps = epochs * (len(data["gamma"]) // batch)
+    tc = TrainConfig(epochs=epochs, batch_size=batch,
                      learning_rate=settings["learning_rate"], clip_norm=settings["clip_norm"], seed=seed,
                      schedule="cosine", final_lr_scale=0.1, checkpoint_every=500,
                      validate_every=max(steps // 16, 1) if validate else 0)

@@ -115,13 +115,14 @@ def train_ae(deltas, subj, rests, faces, a: dict, latent: int, seed: int, ckpt: 
 
     batch = min(a["batch_size"], len(deltas))
     steps = a["epochs"] * (len(deltas) // batch)
-    validate = None
     if curves:
         err = jax.jit(lambda p, d: jnp.sum(jnp.mean(jnp.linalg.norm(soft_ae.reconstruct(p, d) - d, axis=-1), -1)))
 
         def validate(p):  # compiled once: the params are an argument
             return {f"{k}_mm": 1000.0 * sum(float(err(p, jnp.asarray(d[i:i + 512]))) for i in range(0, len(d), 512)) / len(d)
                     for k, (d, _, _) in curves.items()}
+    else:
+        validate = None
     tc = TrainConfig(epochs=a["epochs"], batch_size=batch, learning_rate=a["learning_rate"],
                      seed=seed, checkpoint_every=1000, schedule="cosine", final_lr_scale=0.1,
                      validate_every=max(steps // 16, 1) if curves else 0)
@@ -172,21 +173,29 @@ def run(args: argparse.Namespace) -> int:
     with Timer() as t_load:
         deltas, subj, betas = load_offsets(run_dir, splits["sequences"]["train"], a["frame_stride"])
         rests = rest_of(body, betas)
-        tests = {}
-        for split, names in split_test(splits).items():
-            if names:
-                d, s, b = load_offsets(run_dir, names, 1)
-                tests[split] = (d, s, rest_of(body, b))
-        curves_data = None
-        if splits["sequences"]["validation"]:  # convergence curves: ~1000 frames each of train and validation
-            d, s, b = load_offsets(run_dir, splits["sequences"]["validation"], 1)
-            pick = lambda n: slice(None, None, max(n // 1000, 1))  # noqa: E731
-            curves_data = {"train": (deltas[pick(len(deltas))], subj[pick(len(deltas))], rests),
-                           "validation": (d[pick(len(d))], s[pick(len(d))], rest_of(body, b))}
+        # What the size comparison scores on; the extra seeds alone need neither.
+        tests, curves_data = ({}, None) if done else _held_out(run_dir, body, splits, deltas, subj, rests)
     if not done:
-        _compare(args, cfg, run_dir, body, faces, splits, deltas, subj, rests, tests, curves_data, t_load.s)
-    _extra_seeds(args, cfg, run_dir, faces, deltas, subj, rests, done)
+        _compare(args, cfg, run_dir, body, faces, deltas, subj, rests, tests, curves_data, t_load.s)
+    _extra_seeds(args, cfg, run_dir, faces, deltas, subj, rests)
     return 0
+
+
+def _held_out(run_dir, body, splits, deltas, subj, rests):
+    """(tests {group: (frames, subject index, rests)} of `split_test`, the convergence curves' data: ~1000
+    frames each of train and validation, None without validation sequences)."""
+    tests = {}
+    for split, names in split_test(splits).items():
+        if names:
+            d, s, b = load_offsets(run_dir, names, 1)
+            tests[split] = (d, s, rest_of(body, b))
+    curves_data = None
+    if splits["sequences"]["validation"]:
+        d, s, b = load_offsets(run_dir, splits["sequences"]["validation"], 1)
+        pick = lambda n: slice(None, None, max(n // 1000, 1))  # noqa: E731
+        curves_data = {"train": (deltas[pick(len(deltas))], subj[pick(len(deltas))], rests),
+                       "validation": (d[pick(len(d))], s[pick(len(d))], rest_of(body, b))}
+    return tests, curves_data
 
 
 def _pca(cfg, deltas, width):
@@ -196,7 +205,7 @@ def _pca(cfg, deltas, width):
                        key=jax.random.key(cfg["seed"]))
 
 
-def _extra_seeds(args, cfg, run_dir, faces, deltas, subj, rests, done: bool) -> None:
+def _extra_seeds(args, cfg, run_dir, faces, deltas, subj, rests) -> None:
     """Seeds 1..N-1 of the pipeline's autoencoder (`experiments.common.seed_dir`); metrics.json's ae.seeds."""
     from experiments.common import read_metrics, seed_dir, seed_of, update_metrics
     from jsoft import api, distributed
@@ -216,7 +225,7 @@ def _extra_seeds(args, cfg, run_dir, faces, deltas, subj, rests, done: bool) -> 
         update_metrics(run_dir, "ae", dict(read_metrics(run_dir)["ae"], seeds=max(args.seeds, 1)))
 
 
-def _compare(args, cfg, run_dir, body, faces, splits, deltas, subj, rests, tests, curves_data, load_s) -> None:
+def _compare(args, cfg, run_dir, body, faces, deltas, subj, rests, tests, curves_data, load_s) -> None:
     """Table 1: each size's autoencoder against PCA on the test groups; the pipeline's size to soft_ae.msgpack."""
     from experiments.common import Timer, curve_of, update_metrics
     from jsoft import api, distributed

@@ -8,6 +8,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jsoft.api import MODEL_FPS as FPS  # the models' rate: renders are resampled to it
+
 DEFAULTS = {
     "eval": {
         "variants": ["paper", "paper_ar", "ours", "ours_transfer", "ours_raw_theta"],
@@ -44,8 +46,6 @@ LABELS = {
     "ours_transfer": "ours + motion transfer",
     "ours_raw_theta": "ours with raw theta instead of theta_bar",
 }
-FPS = 60.0  # the models' rate (jsoft.api.MODEL_FPS): renders are resampled to it
-
 
 DEFAULT_AR_ORDER = 4  # the AR path of "paper_ar" when the run's own model has none
 
@@ -351,6 +351,7 @@ def claims_of(summary: dict, curves: dict) -> list[str]:
 def run(args: argparse.Namespace) -> int:
     import glob
     import json
+    import os
     import platform
 
     from experiments.common import (Timer, load_body, read_metrics, require, seed_dir, setup, train_regressor_variant,
@@ -420,7 +421,7 @@ def run(args: argparse.Namespace) -> int:
     full, _ = api.load(run_dir / "model.msgpack")
     print("eval: runtime profile", flush=True)
     runtime = runtime_profile(full, e["runtime_rounds"])
-    runtime["machine"] = f"{platform.processor() or platform.machine()}, {__import__('os').cpu_count()} cores"
+    runtime["machine"] = f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores"
     (run_dir / "figures").mkdir(exist_ok=True)
     (run_dir / "renders").mkdir(exist_ok=True)
     plot_speed(curves, run_dir / "figures" / "speed_vs_beta1.png")
