@@ -74,12 +74,14 @@ def motion_category(sequence: str) -> str:
 
 
 def validate_dataset(run_dir, body, splits: dict, config=None, out_dir=None, plots: bool = True,
-                     progress=print) -> dict:
+                     progress=print, model: str = "membrane") -> dict:
     """Check a simulated dataset (data/ of a run folder) and the simulator against `TARGETS`.
 
     Writes data/validation.json (everything measured, each target with its value and ok flag) and
     figures/data_*.png; returns the compact summary for metrics.json (fat_ratio, linearity_residual,
-    magnitudes, frequencies, decay times, ...). config: the SimConfig the data was made with.
+    magnitudes, frequencies, decay times, ...). config: the SimConfig the data was made with. model: the
+    engine that made it; the controlled simulations (section 2) drive the membrane model, so for
+    "volume" only the dataset itself is checked (its own targets: docs/measurements/volume.md).
     """
     import jax
 
@@ -209,8 +211,10 @@ def validate_dataset(run_dir, body, splits: dict, config=None, out_dir=None, plo
     tgt["linearity_residual_free_running"] = judged("linearity_residual", lin_free)
 
     # -- 2. controlled simulations on the mean shape and a fat sweep ---------------------------------
-    progress("validate: controlled simulations (free decay, stop decay, fat sweep, substeps)")
     ctl = report["controlled"]
+    if model != "membrane":
+        return _dataset_only(report, out_dir, model, lin_mean, lin_free)
+    progress("validate: controlled simulations (free decay, stop decay, fat sweep, substeps)")
     decay = free_decay_by_region(sim)
     ctl["free_decay"] = decay
     if decay:
@@ -246,6 +250,21 @@ def validate_dataset(run_dir, body, splits: dict, config=None, out_dir=None, plo
                "targets_ok": {k: v["ok"] for k, v in tgt.items()}, "all_ok": report["all_ok"]}
     for k, v in tgt.items():
         summary[k] = v["value"]
+    return summary
+
+
+def _dataset_only(report: dict, out_dir: Path, model: str, lin_mean: float, lin_free: float) -> dict:
+    """validation.json and the summary when the controlled (membrane) simulations do not apply."""
+    from jsoft.files import write_json
+
+    tgt = report["targets"]
+    report["controlled"] = {"skipped": f"the controlled simulations drive the membrane model; the data is {model}'s"}
+    report["all_ok"] = all(v["ok"] for v in tgt.values())
+    out_dir.mkdir(parents=True, exist_ok=True)
+    write_json(out_dir / "validation.json", report)
+    summary = {"fat_ratio": None, "linearity_residual": lin_mean, "linearity_residual_free_running": lin_free,
+               "targets_ok": {k: v["ok"] for k, v in tgt.items()}, "all_ok": report["all_ok"]}
+    summary.update({k: v["value"] for k, v in tgt.items()})
     return summary
 
 

@@ -35,9 +35,22 @@ DEFAULTS = {
         "substeps": 6,
         "batch": 8,  # sequences simulated together
         "renders": 3,  # frames rendered for the heaviest and the thinnest subject
-    }
+    },
+    "sim": {
+        # The soft-tissue engine: "membrane" (jsoft.sim, the surface model; data.substeps applies) or
+        # "volume" (jsoft.sim.volume, tetrahedral flesh; docs/measurements/volume.md). The default stays
+        # "membrane" while the volume engine misses its speed target (a default run would not fit its budget).
+        "model": "membrane",
+        # VolumeConfig fields to override for the volume engine, e.g. {substeps: 4, iterations: 20}
+        # (fps and burn_in come from the data section).
+        "volume": {},
+    },
 }
 FPS = 60.0
+MODELS = ("membrane", "volume")
+# Per-sequence simulator statistics stored beside each truth file, per engine.
+TRUTH_STATS = {"membrane": ("strain_limit_fraction", "contact_fraction"),
+               "volume": ("inverted_tet_frames", "skinning_inverted_tet_frames", "peak_displacement_m")}
 
 
 def check_config(cfg: dict) -> str | None:
@@ -50,7 +63,38 @@ def check_config(cfg: dict) -> str | None:
     for key in ("max_frames", "substeps", "batch"):
         if d[key] < 1:
             return f"'data.{key}' = {d[key]} (expected at least 1)"
+    return _check_sim(cfg["sim"])
+
+
+def _check_sim(sim: dict) -> str | None:
+    if sim["model"] not in MODELS:
+        return f"'sim.model' = {sim['model']!r} (expected one of: {', '.join(MODELS)})"
+    if not sim["volume"]:
+        return None
+    import dataclasses
+
+    from jsoft.sim.volume import VolumeConfig
+
+    fields = {f.name: f.default for f in dataclasses.fields(VolumeConfig) if f.name not in ("fps", "burn_in")}
+    for key, value in sim["volume"].items():
+        if key not in fields:
+            return f"unknown key 'sim.volume.{key}' (expected one of: {', '.join(sorted(fields))}; fps and burn_in " \
+                   "come from the data section)"
+        default = fields[key]
+        ok = (isinstance(value, bool) if isinstance(default, bool) else
+              isinstance(value, int) and not isinstance(value, bool) if isinstance(default, int) else
+              isinstance(value, (int, float)) and not isinstance(value, bool))
+        if not ok:
+            return f"'sim.volume.{key}' = {value!r} (expected a {type(default).__name__} like {default!r})"
     return None
+
+
+def volume_config(cfg: dict):
+    """The VolumeConfig of a run: its defaults, the data section's fps and burn-in, then `sim.volume`."""
+    from jsoft.sim.volume import VolumeConfig
+
+    vol = {k: (float(v) if isinstance(getattr(VolumeConfig, k), float) else v) for k, v in cfg["sim"]["volume"].items()}
+    return VolumeConfig(fps=FPS, burn_in=cfg["data"]["burn_in"]).replace(**vol)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -198,8 +242,12 @@ def run(args: argparse.Namespace) -> int:
     splits["fatness"] = {s: float(fatness(body, b)) for s, b in subjects.items()}
     splits["breast_score"] = {s: float(breast_score(breast_prominence(body, b, regions))) for s, b in subjects.items()}
     splits["fps"] = FPS
+    model = cfg["sim"]["model"]
+    config = SimConfig(substeps=d["substeps"], burn_in=d["burn_in"], fps=FPS) if model == "membrane" else volume_config(cfg)
+    # Sequences an earlier run of this plan lost to a blow-up are not in its dataset (--force retries them).
+    failed = read_splits(run_dir).get("failed", {}) if (out / "splits.json").exists() and not args.force else {}
+    splits["sequences"] = {k: [n for n in v if n not in failed] for k, v in splits["sequences"].items()}
     names = [n for part in ("train", "validation", "test") for n in splits["sequences"][part]]
-    config = SimConfig(substeps=d["substeps"], burn_in=d["burn_in"], fps=FPS)
     done_before = _complete(h5, names) and (out / "splits.json").exists() and not args.force
     if done_before and read_splits(run_dir).get("sequences") != splits["sequences"]:
         from jsoft.errors import ConfigError
@@ -222,10 +270,12 @@ def run(args: argparse.Namespace) -> int:
         from experiments.data_validation import validate_dataset  # the simulator's own dataset report
 
         with Timer() as t_val:
-            summary["validation"] = validate_dataset(run_dir, body, splits, config=config)
+            summary["validation"] = validate_dataset(run_dir, body, splits, config=config if model == "membrane" else None,
+                                                     model=model)
         summary["validate_s"] = t_val.s
+        fat = summary["validation"]["fat_ratio"]
         print(f"data: validation in {t_val.s:.0f} s -> {out / 'validation.json'}; "
-              f"fat ratio {summary['validation']['fat_ratio']:.1f}, linearity residual "
+              f"fat ratio {'n/a' if fat is None else f'{fat:.1f}'}, linearity residual "
               f"{summary['validation']['linearity_residual']:.2f}, all targets met: {summary['validation']['all_ok']}")
     update_metrics(run_dir, "data", summary)
     return 0
@@ -234,14 +284,18 @@ def run(args: argparse.Namespace) -> int:
 def _simulate(args, cfg, run_dir, body, files, subjects, splits, names, config, regions) -> dict | None:
     """Simulate the sequences that are not on disk yet, then assemble dyna.h5 (streamed, atomic).
 
-    None on every process but 0 of a multi-host run (process 0 assembles and summarises)."""
+    A sequence the volume engine blows up on is left out (named with its frame in the log, in
+    splits.json's "failed" and in the summary); the others are kept, and splits["sequences"] loses it.
+    Offsets that are not finite are never written. None on every process but 0 of a multi-host run
+    (process 0 assembles and summarises)."""
     import jax
 
     from experiments.common import Timer
     from jsoft import distributed
     from jsoft.data import names as seqnames
     from jsoft.data.dyna import DynaFile, write_dyna
-    from jsoft.data.store import write_splits, write_truth
+    from jsoft.data.store import read_truth, write_splits, write_truth
+    from jsoft.errors import NumericalError
     from jsoft.files import read_npz, save_npz, write_text
     from jsoft.progress import progress_bar
     from jsoft.sim import Chunk, Job, Simulator
@@ -257,7 +311,7 @@ def _simulate(args, cfg, run_dir, body, files, subjects, splits, names, config, 
     # A part is written (atomically) after its truth file, so an existing part means a finished sequence.
     todo = [n for n in mine if args.force or not (parts / f"{n}.npz").exists()]
     devices = distributed.local_mesh(distributed.mesh_from_config(cfg))
-    sim = Simulator(body, config, batch=d["batch"], regions=regions, devices=devices)
+    model = cfg["sim"]["model"]
     jobs, frames_total = [], 0
     for n in todo:
         subject, motion = seqnames.split(n)
@@ -268,23 +322,40 @@ def _simulate(args, cfg, run_dir, body, files, subjects, splits, names, config, 
     thin = max(subjects, key=lambda s: subjects[s][1])
     renders = {}
     pending: dict[int, list] = {}
-    stats_all = {}
+    stats_all, failed = {}, {}
+    offset_sum, offset_count = 0.0, 0  # |Delta| summed over every vertex-frame of the written truth, m
+    if model == "volume":  # one device; a blow-up ends only its own sequence
+        from jsoft.sim.volume import VolumeSimulator
+
+        # Every planned shape, not only this call's: the same layout in every process and on a resume.
+        events = VolumeSimulator(body, config, batch=d["batch"], regions=regions,
+                                 betas=list(subjects.values())).stream(jobs, keep_going=True)
+    else:
+        events = Simulator(body, config, batch=d["batch"], regions=regions, devices=devices).stream(jobs)
     bar = progress_bar(frames_total, "simulate", unit="frame")
     with Timer() as t_sim:
-        for ev in sim.stream(jobs):
+        for ev in events:
             if isinstance(ev, Chunk):
                 pending.setdefault(ev.job, []).append(ev)
                 bar.update(len(ev.vertices))
                 continue
             job = jobs[ev.job]
-            chunks = sorted(pending.pop(ev.job), key=lambda c: c.start)
-            verts = np.concatenate([c.vertices for c in chunks])
-            offs = np.concatenate([c.offsets for c in chunks])
+            chunks = sorted(pending.pop(ev.job, []), key=lambda c: c.start)
+            verts = np.concatenate([c.vertices for c in chunks]) if chunks else None
+            offs = np.concatenate([c.offsets for c in chunks]) if chunks else None
+            problem = ev.stats.get("error")
+            if problem is None and not (np.isfinite(offs).all() and np.isfinite(verts).all()):
+                problem = f"sequence {job.name}: non-finite simulated offsets or vertices ({model} engine)"
+            if problem is not None:
+                failed[job.name] = problem
+                print(f"data: {problem}; sequence {job.name} is left out of the dataset, the others are kept")
+                continue
             write_truth(run_dir, job.name, job.beta, job.theta, job.trans, offs,
-                        strain_limit_fraction=ev.stats["strain_limit_fraction"],
-                        contact_fraction=ev.stats["contact_fraction"])
+                        **{k: ev.stats[k] for k in TRUTH_STATS[model]})
             save_npz(parts / f"{job.name}.npz", {"vertices": verts}, compressed=False)
             stats_all[job.name] = ev.stats
+            offset_sum += float(np.linalg.norm(offs, axis=-1).sum())
+            offset_count += offs.shape[0] * offs.shape[1]
             subject, motion = seqnames.split(job.name)
             if subject in (heavy, thin) and subject not in renders and motion.startswith("09"):
                 (run_dir / "renders").mkdir(exist_ok=True)
@@ -295,29 +366,48 @@ def _simulate(args, cfg, run_dir, body, files, subjects, splits, names, config, 
     t_simulate = t_sim.s
     if jax.process_count() > 1:
         merged = _merge_processes(parts, {"stats": stats_all, "renders": renders, "frames": frames_total,
-                                          "simulate_s": t_sim.s})
+                                          "simulate_s": t_sim.s, "failed": failed, "offset_sum": offset_sum,
+                                          "offset_count": offset_count})
         if merged is None:
             return None
-        stats_all, renders = merged["stats"], merged["renders"]
+        stats_all, renders, failed = merged["stats"], merged["renders"], merged["failed"]
         frames_total, t_simulate = merged["frames"], merged["simulate_s"]
+        offset_sum, offset_count = merged["offset_sum"], merged["offset_count"]
+    if failed:
+        if len(failed) == len(names):
+            raise NumericalError(f"data: every one of the {len(names)} sequences blew up ({model} engine); first: "
+                                 f"{next(iter(failed.values()))}")
+        names[:] = [n for n in names if n not in failed]
+        splits["sequences"] = {k: [n for n in v if n not in failed] for k, v in splits["sequences"].items()}
+        splits["failed"] = failed
     with Timer() as t_write:
         write_dyna(h5, {n: (lambda n=n: read_npz(parts / f"{n}.npz")["vertices"]) for n in names}, body.faces)
         write_splits(run_dir, splits)
     for n in names:  # dyna.h5 now holds them: the parts were only there to resume an interrupted run
         (parts / f"{n}.npz").unlink(missing_ok=True)
+    for n in names:  # sequences an interrupted earlier call simulated count too
+        if n not in stats_all:
+            offs = read_truth(run_dir, n)["offsets"]
+            offset_sum += float(np.linalg.norm(offs, axis=-1).sum())
+            offset_count += offs.shape[0] * offs.shape[1]
     frames = {"train": 0, "validation": 0, "test": 0}
     with DynaFile(h5) as f:
         for k in frames:
             frames[k] = int(sum(f.num_frames(n) for n in splits["sequences"][k]))
-    strain = [s["strain_limit_fraction"] for s in stats_all.values()]
-    summary = {"frames": frames["train"] + frames["test"], "frames_split": frames,
+    strain = [s["strain_limit_fraction"] for s in stats_all.values() if "strain_limit_fraction" in s]
+    summary = {"model": model, "frames": frames["train"] + frames["test"], "frames_split": frames,
                "subjects": splits["subjects"], "sequences": splits["sequences"],
                "simulate_s": t_simulate, "simulated_frames": frames_total, "substeps": config.substeps,
                "frames_per_s": frames_total / max(t_simulate, 1e-9), "write_s": t_write.s, "renders": renders,
-               "strain_limit_fraction": float(np.mean(strain)) if strain else None}
+               # whole-body mean |Delta| of the truth, pooled over every vertex-frame of every written sequence
+               "truth_offset_mm": 1000.0 * offset_sum / max(offset_count, 1),
+               "strain_limit_fraction": float(np.mean(strain)) if strain else None, "failed": failed}
+    if model == "volume":
+        summary["inverted_tet_frames"] = int(sum(s["inverted_tet_frames"] for s in stats_all.values()))
     write_text(out / "summary.json", json.dumps({k: v for k, v in summary.items() if k != "sequences"}, indent=2))
     print(f"data: {summary['frames']} frames in {len(names)} sequences ({frames_total} simulated in {t_simulate:.0f} s, "
-          f"{summary['frames_per_s']:.0f} frames/s)")
+          f"{summary['frames_per_s']:.0f} frames/s, {model} engine, mean |Delta| {summary['truth_offset_mm']:.2f} mm"
+          + (f"; {len(failed)} left out after a blow-up" if failed else "") + ")")
     return summary
 
 
@@ -333,13 +423,17 @@ def _merge_processes(parts: Path, mine: dict) -> dict | None:
     distributed.barrier("jsoft.data:simulated")
     if not distributed.is_main():
         return None
-    merged = {"stats": {}, "renders": {}, "frames": 0, "simulate_s": 0.0}
+    merged = {"stats": {}, "renders": {}, "frames": 0, "simulate_s": 0.0, "failed": {}, "offset_sum": 0.0,
+              "offset_count": 0}
     for p in range(jax.process_count()):
         path = parts / f"process_{p}.json"
         got = json.loads(path.read_text())
         path.unlink()
         merged["stats"].update(got["stats"])
         merged["renders"].update(got["renders"])
+        merged["failed"].update(got["failed"])
         merged["frames"] += got["frames"]
+        merged["offset_sum"] += got["offset_sum"]
+        merged["offset_count"] += got["offset_count"]
         merged["simulate_s"] = max(merged["simulate_s"], got["simulate_s"])
     return merged

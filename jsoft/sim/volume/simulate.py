@@ -128,31 +128,47 @@ def thickness_of(params: TissueParams, config: VolumeConfig) -> np.ndarray:
     return np.maximum(np.asarray(params.thickness, np.float64), config.min_thickness)
 
 
-def flesh_of(body, beta, params: TissueParams, config: VolumeConfig, name: str) -> tets.Flesh:
+def flesh_of(body, beta, params: TissueParams, config: VolumeConfig, name: str, rounds: int = 6) -> tets.Flesh:
+    """The flesh of shape beta. Where a tet comes out inverted or flat at rest (the inward offset folds
+    where neighbouring normals diverge, more so on heavy bodies with thicker tissue), the tissue under its
+    vertices is thinned by 0.7x per round (not below min_thickness), so the shapes of a dataset share the
+    mean shape's layout."""
     rest = hostmath.shaped(body, beta)
-    return tets.build(rest, hostmath.vertex_normals(rest, body.faces), body.faces, thickness_of(params, config),
-                      config.layers, config.fold, name)
+    normals = hostmath.vertex_normals(rest, body.faces)
+    h = thickness_of(params, config)
+    for _ in range(rounds):
+        flesh = tets.build(rest, normals, body.faces, h, config.layers, config.fold, name)
+        hit = np.zeros(len(h), bool)
+        hit[flesh.vertex[flesh.tets[~(tets.quality(flesh) > 0.02)]]] = True
+        hit &= flesh.thickness > config.min_thickness * 1.001
+        if not hit.any():
+            break
+        h = np.where(hit, np.maximum(0.7 * flesh.thickness, config.min_thickness), h)
+    return flesh
 
 
-def layout(flesh: tets.Flesh, soft, config: VolumeConfig, name: str) -> Layout:
-    """Free nodes (all but the inner layer, under soft vertices) and kept tets. Soft vertices under a tet
-    that is inverted or flat at rest become kinematic (at most `config.repair` of them, else InputError);
-    creases are handled per step (`_pin`)."""
+def layout(fleshes: Sequence[tets.Flesh], soft, config: VolumeConfig, name: str) -> Layout:
+    """Free nodes (all but the inner layer, under soft vertices) and kept tets, one for every shape in
+    `fleshes` (the same mesh at several betas). Soft vertices under a tet that is inverted or flat at rest
+    in any of them become kinematic (at most `config.repair` of them, else InputError); creases are
+    handled per step (`_pin`)."""
     soft = np.asarray(soft, bool).copy()
     n_soft = max(int(soft.sum()), 1)
-    q = tets.quality(flesh)
+    flesh = fleshes[0]
+    low = np.min([tets.quality(f) for f in fleshes], axis=0)
     repaired = 0
     for _ in range(8):
         free = soft[flesh.vertex] & (flesh.layer < config.layers)
         keep = free[flesh.tets].any(1)
-        bad = keep & ~(q > 0.02)
+        bad = keep & ~(low > 0.02)
         if not bad.any():
             break
         hit = np.unique(flesh.vertex[flesh.tets[bad]])
         repaired += int(soft[hit].sum())
         soft[hit] = False
         if repaired > config.repair * n_soft:
-            tets.check(flesh, keep, name)  # raises the one-line error naming the body and the fix
+            for f in fleshes:
+                tets.check(f, keep, name)  # raises the one-line error naming the body and the fix
     order = np.concatenate([np.flatnonzero(free), np.flatnonzero(~free)]).astype(np.int32)
     return Layout(free, keep, order, repaired)
 
@@ -305,6 +321,14 @@ def _frame(cfg: VolumeConfig, shape: Shape, state: State, inputs):
     finite = jnp.isfinite(speed2) & jnp.all(jnp.isfinite(delta), axis=(0, 1))
     bad = ~finite | (speed2 > cfg.max_speed ** 2)
     first = bad & (state.bad_frame < 0)
+    # A sequence that blew up is parked on its skinning (zero offsets, fresh rotations) for the rest of
+    # the batch: its output is dropped, and no NaN or runaway state stays in the scan.
+    dead = bad | (state.bad_frame >= 0)
+    x = jnp.where(dead[None, None], xhat, x)
+    v = jnp.where(dead[None, None], 0.0, v)
+    delta = jnp.where(dead[None, None], 0.0, delta)
+    skin = jnp.where(dead[None, None], xh[shape.skin], skin)
+    rot = jnp.where(dead[None, None, None], jnp.eye(3, dtype=x.dtype)[None, :, :, None], rot)
     # Bookkeeping over the output frames only: the lead-in's point-reflected poses bend joints past
     # their range (hyperextended knees), where the skinning alone inverts ~1,000 tets (measured).
     # and not in the padding after a sequence's end (its frozen last pose is a sudden stop).
@@ -350,9 +374,14 @@ class VolumeSimulator:
 
         sim = VolumeSimulator(body, VolumeConfig(), batch=8)
         for event in sim.stream(jobs): ...     # jsoft.sim.simulator Chunk / Done events, as the surface model
+
+    betas: the shapes that will be simulated besides the mean one (a tet that one of them inverts at rest
+    makes its soft vertices kinematic for all, within `VolumeConfig.repair`; a shape not listed that has
+    such a tet is an InputError when its batch starts).
     """
 
-    def __init__(self, body, config: VolumeConfig = VolumeConfig(), batch: int = 8, regions: Regions | None = None):
+    def __init__(self, body, config: VolumeConfig = VolumeConfig(), batch: int = 8, regions: Regions | None = None,
+                 betas: Sequence | None = None):
         if config.burn_in < 1:
             raise InputError(None, f"burn_in = {config.burn_in}", "burn_in >= 1 (frame 0 is the start state)")
         if has_pose_correctives(body):
@@ -366,7 +395,10 @@ class VolumeSimulator:
         self._stats = population_stats(body)
         zero = np.zeros(body.num_betas)
         mean = self.tissue(zero)
-        self.layout = layout(flesh_of(body, zero, mean, config, self.name), mean.soft, config, self.name)
+        # One layout for every shape to be simulated (one compile): made valid for the mean shape and `betas`.
+        shapes = [zero] + [np.asarray(b, np.float64) for b in (betas or [])]
+        fleshes = [flesh_of(body, b, self.tissue(b), config, self.name) for b in shapes]
+        self.layout = layout(fleshes, mean.soft, config, self.name)
         self._shapes: dict[bytes, Shape] = {}
 
     def tissue(self, beta) -> TissueParams:
@@ -384,8 +416,12 @@ class VolumeSimulator:
             self._shapes[key] = out
         return out
 
-    def stream(self, jobs: Sequence[Job]) -> Iterator[Chunk | Done]:
-        """Simulate `jobs`, batched per shape (and tissue parameters), longest first."""
+    def stream(self, jobs: Sequence[Job], keep_going: bool = False) -> Iterator[Chunk | Done]:
+        """Simulate `jobs`, batched per shape (and tissue parameters), longest first.
+
+        A blow-up raises NumericalError naming the sequence and frame; with keep_going it ends only that
+        sequence: its Done comes at once with stats {"error": message, "frame": f} (chunks already sent
+        for it are the caller's to drop) and the rest of the batch goes on."""
         groups: dict[tuple, list[int]] = {}
         for i, job in enumerate(jobs):
             key = (np.asarray(job.beta, np.float64).tobytes(), id(job.params) if job.params is not None else None)
@@ -393,9 +429,9 @@ class VolumeSimulator:
         for ids in groups.values():
             ids = sorted(ids, key=lambda i: -len(jobs[i].theta))
             for s in range(0, len(ids), self.batch):
-                yield from self._run_batch([(i, jobs[i]) for i in ids[s:s + self.batch]])
+                yield from self._run_batch([(i, jobs[i]) for i in ids[s:s + self.batch]], keep_going)
 
-    def _run_batch(self, items):
+    def _run_batch(self, items, keep_going: bool = False):
         cfg, c = self.config, self.config.chunk
         job0 = items[0][1]
         shape = self.shape(job0.beta, job0.params, job0.name)
@@ -417,23 +453,33 @@ class VolumeSimulator:
         state = _start(cfg, shape, jnp.asarray(G[0]), jnp.asarray(t[0]), jnp.asarray(G[1]), jnp.asarray(t[1]),
                        jnp.asarray(np.array([len(m[0]) for m in motions], np.int32)))
         burn = cfg.burn_in
+        failed: set[int] = set()
         for k0 in range(1, t_pad, c):
             state, (x, delta) = _run_chunk(cfg, shape, state, (jnp.asarray(G[k0:k0 + c]), jnp.asarray(t[k0:k0 + c])))
             bad = np.asarray(state.bad_frame)[:n_real]
             # A blow-up in the frozen padding after a sequence is not that sequence's.
             bad = np.where(bad + 1 < np.asarray(lengths), bad, -1)
-            if (bad >= 0).any():
-                j = int(np.argmax(bad >= 0))
+            for j in np.flatnonzero(bad >= 0):
+                if j in failed:
+                    continue
                 frame = int(bad[j]) + 1 - burn
-                raise NumericalError(f"volume simulation blew up in sequence {items[j][1].name} at frame {frame}: "
-                                     f"non-finite or |v| > {cfg.max_speed} m/s; raise substeps / iterations or "
-                                     "check the motion")
-            yield from chunks_of(items, np.asarray(x), np.asarray(delta), k0, lengths, burn)
+                when = f"frame {frame}" + (" (in the lead-in before frame 0)" if frame < 0 else "")
+                message = (f"volume simulation blew up in sequence {items[j][1].name} at {when}: non-finite or "
+                           f"|v| > {cfg.max_speed} m/s; raise substeps / iterations or check the motion")
+                if not keep_going:
+                    raise NumericalError(message)
+                failed.add(int(j))
+                yield Done(items[j][0], {"error": message, "frame": frame, "frames": lengths[j] - burn})
+            gone = {items[j][0] for j in failed}
+            yield from (ch for ch in chunks_of(items, np.asarray(x), np.asarray(delta), k0, lengths, burn)
+                        if ch.job not in gone)
         vol, skin_vol = np.asarray(state.volume_change), np.asarray(state.skin_volume_change)
         excess = np.asarray(state.excess_volume_change)
         names = self.regions.names
         groups = [g for g in range(len(names)) if float(np.asarray(shape.sys.group_volume)[g]) > 0]
         for j, (job_id, _) in enumerate(items):
+            if j in failed:
+                continue
             yield Done(job_id, {"frames": lengths[j] - burn, "substeps": cfg.substeps, "iterations": cfg.iterations,
                                 "inverted_tet_frames": int(np.asarray(state.inverted)[j]),
                                 "skinning_inverted_tet_frames": int(np.asarray(state.skin_inverted)[j]),
