@@ -182,8 +182,20 @@ def _det(m):
             + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0]))
 
 
-def _refine(f, r, iterations: int):
-    """Component form of `extract_rotation` on nested lists."""
+def fence(tree, live):
+    """`tree` unchanged, but materialised: XLA's CPU fusion evaluates a fused producer once for every element
+    of every consumer, so a chain that feeds 9 (or 12) component arrays was computed 9 (12) times over
+    (measured: the rotation refinement and the targets were 80 % of an iteration). A conditional's operands
+    and results are buffers. `live`: any traced boolean (both branches return `tree`; a constant one would be
+    folded away with the conditional); None: no fence."""
+    if live is None:
+        return tree
+    # Two branches XLA cannot prove equal before fusion (identical ones are merged and the fence is gone).
+    return jax.lax.cond(live, lambda t: t, lambda t: jax.tree.map(lambda a: a * 1.0, t), tree)
+
+
+def _refine(f, r, iterations: int, live=None):
+    """Component form of `extract_rotation` on nested lists (`fence`d per step when live is given)."""
     for _ in range(iterations):
         # omega = sum over columns i of r_i x f_i, divided by |sum_i r_i . f_i|
         o = [sum(r[(c + 1) % 3][i] * f[(c + 2) % 3][i] - r[(c + 2) % 3][i] * f[(c + 1) % 3][i] for i in range(3))
@@ -197,6 +209,7 @@ def _refine(f, r, iterations: int):
         k = [oc / w for oc in o]
         sn = jnp.where(small, 0.0, jnp.sin(w))
         cs = jnp.where(small, 0.0, 1.0 - jnp.cos(w))
+        k, sn, cs = fence((k, sn, cs), live)
         # Rodrigues: I + sin K + (1 - cos) K^2, K^2 = k k^T - I
         rot = [[(1.0 if i == j else 0.0) + cs * (k[i] * k[j] - (1.0 if i == j else 0.0)) for j in range(3)]
                for i in range(3)]
@@ -254,18 +267,20 @@ def _solve(sys: System, rhs):
     return (sys.k_inv @ rhs.reshape(n, c * k)).reshape(n, c, k)
 
 
-def local_targets(sys: System, par: Params, x_all, r):
+def local_targets(sys: System, par: Params, x_all, r, live=None):
     """Per-tet weighted targets w_s R + w_v P_vol (T, 3, 3, N), det F (T, N) and the rotations R at x_all,
     from the rotation guess r. Where J (or, with par.average, J~) is below 0.2 (a tet crushed or
-    inverted, e.g. by the skinning of a sharply bent joint) the volume target is R too."""
+    inverted, e.g. by the skinning of a sharply bent joint) the volume target is R too. live: a traced
+    True to `fence` the intermediate results (inside the solver's loop)."""
     xc = x_all[sys.tets]  # (T, 4, 3, N)
     g = [[sys.grad[:, c, j][:, None] for j in range(3)] for c in range(4)]
-    f = [[sum(xc[:, c, i] * g[c][j] for c in range(4)) for j in range(3)] for i in range(3)]
-    rr = _refine(f, _rows(r), par.polar)
+    f = fence([[sum(xc[:, c, i] * g[c][j] for c in range(4)) for j in range(3)] for i in range(3)], live)
+    rr = _refine(f, _rows(r), par.polar, live)
     j = _det(f)
     j_bar = jnp.mean(node_average(sys, j)[sys.tets], axis=1) if par.average else j  # (T, N)
-    ok = j_bar > 0.2
     scale = jnp.clip(j_bar, 0.2, 5.0) ** (-par.gamma)
+    rr, scale, j_bar = fence((rr, scale, j_bar), live)
+    ok = j_bar > 0.2
     ws, wv = sys.w_shear[:, None], sys.w_volume[:, None]
     q = [[ws * rr[a][b] + wv * jnp.where(ok, f[a][b] * scale, rr[a][b]) for b in range(3)] for a in range(3)]
     return q, j, rr
@@ -314,17 +329,32 @@ def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r, hold=None):
 
     rho = par.chebyshev
 
-    def body(k, carry):
-        xf, x_prev, omega, rot = carry
-        q, _, rot = local_targets(sys, par, jnp.concatenate([xf, xk_new]), rot)
-        force = node_forces(sys, [[q[i][j] + const[i][j] for j in range(3)] for i in range(3)])
-        x_hat = project(_solve(sys, b + force), hold)
+    live = jnp.isfinite(v[0, 0, 0])  # the `fence` predicate: traced, its value does not matter
+
+    def local(xf, rot):  # the weighted targets plus the kinematic nodes' constant part
+        q, _, rot = local_targets(sys, par, jnp.concatenate([xf, xk_new]), rot, live)
+        return [[q[i][j] + const[i][j] for j in range(3)] for i in range(3)], rot
+
+    def solve(k, xf, x_prev, omega, q):  # the global step, the constraints, Chebyshev
+        x_hat = project(_solve(sys, b + node_forces(sys, q)), hold)
         if rho <= 0:
-            return x_hat, xf, omega, rot
+            return x_hat, omega
         omega = jnp.where(k < par.delay, 1.0, jnp.where(k == par.delay, 2.0 / (2.0 - rho * rho),
                                                         4.0 / (4.0 - rho * rho * omega)))
-        return omega * (x_hat - x_prev) + x_prev, xf, omega, rot
+        return omega * (x_hat - x_prev) + x_prev, omega
 
-    x_new, _, _, r = jax.lax.fori_loop(0, par.iterations, body, (y, y, jnp.ones((), x.dtype), _rows(r)))
+    # The targets q travel in the loop carry (local step at the END of an iteration, the global step at the
+    # start of the next): a carry is a materialised buffer, where inside one iteration XLA fused the local
+    # step into the per-corner force concatenation and recomputed it for every corner and component (12x,
+    # measured: 24 of 30 ms).
+    def body(k, carry):
+        xf, x_prev, omega, rot, q = carry
+        x_next, omega = solve(k, xf, x_prev, omega, q)
+        q, rot = local(x_next, rot)
+        return x_next, xf, omega, rot, q
+
+    q0, rot0 = local(y, _rows(r))
+    xf, x_prev, omega, r, q = jax.lax.fori_loop(0, par.iterations - 1, body, (y, y, jnp.ones((), x.dtype), rot0, q0))
+    x_new, _ = solve(par.iterations - 1, xf, x_prev, omega, q)
     j = det3(deformation(jnp.concatenate([x_new, xk_new])[sys.tets], sys.grad))
     return x_new, (x_new - x) / h, j, _array(r)
