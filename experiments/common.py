@@ -98,12 +98,19 @@ class Timer:
         return False
 
 
-def load_run(run: Path):
-    """(params, meta, body) of a run folder: model.msgpack and the body named in its config.yaml."""
+def load_run(run: Path | None):
+    """(params, meta, body) of a run folder: model.msgpack and the body named in its config.yaml; with no
+    run, the model shipped in the package (`jsoft.pretrained`) on the embedded default body."""
     import yaml
 
     import jsoft
 
+    if run is None:
+        import jsoft.body
+        from jsoft.pretrained import pretrained
+
+        params, meta = pretrained()
+        return params, meta, jsoft.body.default()
     run = Path(run)
     model = run / "model.msgpack"
     if not model.is_file():
@@ -147,17 +154,18 @@ def training_records(run: Path, cfg: dict, body, k: int = 0) -> list[dict]:
 
 def train_regressor_variant(run: Path, cfg: dict, body, overrides: dict | None = None, out_dir: Path | None = None,
                             force: bool = False, records=None, redo_transfer: bool | None = None, k: int = 0,
-                            curves: bool = False) -> dict:
+                            curves: bool = False, desc: str = "regress") -> dict:
     """Train one regressor variant (the full model, or an ablation via overrides of the regress settings) of
     seed k (its autoencoder, `seed_dir`, and its random seed, `seed_of`) on the run's training fits and write
     its regressor.msgpack and model.msgpack; returns the stage report ({} on every process but the main one).
 
-    force retrains from scratch; the transferred sequences are redone too unless redo_transfer is False
-    (variants of one eval run share them, and the records of their seed: `training_records`). curves: record
+    force retrains from scratch; seed 0's transferred sequences are redone too unless redo_transfer is False
+    (variants of one eval run share them, every seed reads them: `shared_transfer`; the variants of a seed
+    share its records: `training_records`). curves: record
     train and validation vertex error vs step (`jsoft.transfer.curve_validation`) in the report's "curves"."""
     from jsoft import api, distributed
     from jsoft.data.sequences import with_gamma
-    from jsoft.transfer import assemble, cached_transfer, curve_validation, train_regressor
+    from jsoft.transfer import assemble, curve_validation, train_regressor
 
     rcfg = dict(cfg["regress"], **(overrides or {}))
     out_dir = Path(out_dir or run)
@@ -170,9 +178,8 @@ def train_regressor_variant(run: Path, cfg: dict, body, overrides: dict | None =
         if not rcfg["mirror"]:
             records = [r for r in records if not r["mirror"]]
     with Timer() as t_transfer:
-        folder = seed_dir(run, k) / "logs" / f"transfer{'' if rcfg['mirror'] else '_nomirror'}"
-        extra = cached_transfer(records, rcfg, seed_of(cfg, k), folder,
-                                resume=not (force if redo_transfer is None else redo_transfer)) if rcfg["transfer"] else []
+        extra = shared_transfer(run, cfg, body, rcfg, k, records, soft_params,
+                                redo=force if redo_transfer is None else redo_transfer) if rcfg["transfer"] else []
     validate, zero = None, None
     if curves:
         from jsoft.data.sequences import sequence_records
@@ -184,7 +191,7 @@ def train_regressor_variant(run: Path, cfg: dict, body, overrides: dict | None =
         validate, zero = curve_validation(soft_params, parts, rcfg)
     with Timer() as t_train:
         params, history = train_regressor(with_gamma(records + extra, rcfg["raw_theta"]), rcfg, seed_of(cfg, k),
-                                          out_dir / "logs" / "regress_ckpt", resume=not force,
+                                          out_dir / "logs" / "regress_ckpt", resume=not force, desc=desc,
                                           mesh=distributed.mesh_from_config(cfg), validate=validate)
     if not distributed.is_main():  # every process trained the same replicated params; one writes them
         return {}
@@ -201,6 +208,94 @@ def train_regressor_variant(run: Path, cfg: dict, body, overrides: dict | None =
     if curves and "validation" in (zero or {}):
         report["curves"] = {"regressor": curve_of(history, zero["validation"])}
     return report
+
+
+def transfer_folder(run: Path, rcfg: dict) -> Path:
+    """Where seed 0's transferred sequences of regress settings rcfg are cached (`jsoft.transfer.transfer_cache`)."""
+    return seed_dir(run, 0) / "logs" / f"transfer{'' if rcfg['mirror'] else '_nomirror'}"
+
+
+def shared_transfer(run: Path, cfg: dict, body, rcfg: dict, k: int, records, soft_params, redo: bool) -> list[dict]:
+    """The transferred sequences of regress settings rcfg, in seed k's codes. Motion transfer is data
+    augmentation: its subject regressors are trained once per run and settings, with seed 0's autoencoder
+    and random seed, and every other seed reads the same transferred offsets through its own encoder
+    (`jsoft.transfer.recode`), as it shares the simulated data and the fit. redo retrains seed 0's."""
+    from jsoft import api
+    from jsoft.transfer import cached_transfer, recode, transfer_cache
+
+    folder = transfer_folder(run, rcfg)
+    if k == 0:
+        return cached_transfer(records, rcfg, seed_of(cfg, 0), folder, resume=not redo)
+    if not transfer_cache(rcfg, seed_of(cfg, 0), folder).exists():
+        base = training_records(run, dict(cfg, regress=rcfg), body, 0)
+        cached_transfer([r for r in base if rcfg["mirror"] or not r["mirror"]], rcfg, seed_of(cfg, 0), folder)
+    soft0, _ = api.load(seed_dir(run, 0) / "soft_ae.msgpack")
+    return recode(cached_transfer(None, rcfg, seed_of(cfg, 0), folder), soft0, soft_params)
+
+
+def variant_job(job: dict) -> float:
+    """One regressor variant, trained from a plain job dict (run, cfg, overrides, out_dir, force, k, desc) with
+    seed 0's transferred sequences already on disk: what `run_jobs` sends to a worker. Returns seconds."""
+    cfg, run = job["cfg"], Path(job["run"])
+    with Timer() as t:
+        train_regressor_variant(run, cfg, load_body(cfg), job["overrides"], Path(job["out_dir"]), force=job["force"],
+                                redo_transfer=False, k=job["k"], desc=job["desc"])
+    return t.s
+
+
+def transfer_job(job: dict) -> float:
+    """Seed 0's transferred sequences of one set of regress settings (job: run, cfg, overrides, force)."""
+    cfg, run = job["cfg"], Path(job["run"])
+    rcfg = dict(cfg["regress"], **job["overrides"])
+    with Timer() as t:
+        body = load_body(cfg)
+        records = [r for r in training_records(run, dict(cfg, regress=rcfg), body, 0) if rcfg["mirror"] or not r["mirror"]]
+        from jsoft import api
+
+        shared_transfer(run, cfg, body, rcfg, 0, records, api.load(run / "soft_ae.msgpack")[0], redo=job["force"])
+    return t.s
+
+
+def train_rows(run: Path, cfg: dict, rows: list[dict], force: bool, workers: int) -> dict:
+    """Train regressor rows (dicts: name, overrides, out_dir, k) of a run, `workers` at a time: first seed 0's
+    transferred sequences of every transfer setting the rows need (once each: every seed reads them,
+    `shared_transfer`), then the rows. Returns {"<name>_train_s": s, "transfer_s": s, "rows_s": s}."""
+    import jax
+    from jsoft.transfer import transfer_cache
+
+    transfers = {}
+    for row in rows:
+        rcfg = dict(cfg["regress"], **row["overrides"])
+        cache = transfer_cache(rcfg, seed_of(cfg, 0), transfer_folder(run, rcfg))
+        if rcfg["transfer"] and (force or not cache.exists()):
+            transfers[cache] = {"run": str(run), "cfg": cfg, "overrides": row["overrides"], "force": force}
+    jobs = [{"run": str(run), "cfg": cfg, "force": force, "desc": row["name"], **row, "out_dir": str(row["out_dir"])}
+            for row in rows]
+    workers = workers if jax.process_count() == 1 else 1  # several hosts: each process trains every row itself
+    print(f"{len(transfers)} motion transfer(s), then {len(jobs)} regressor row(s), {max(min(workers, len(jobs)), 1)} at a time",
+          flush=True)
+    out = {}
+    with Timer() as t:
+        run_jobs(transfer_job, list(transfers.values()), workers)
+    out["transfer_s"] = t.s
+    with Timer() as t:
+        for job, seconds in zip(jobs, run_jobs(variant_job, jobs, workers)):
+            out[f"{job['name']}_train_s"] = seconds
+    out["rows_s"] = t.s
+    return out
+
+
+def run_jobs(fn, jobs: list, workers: int) -> list:
+    """[fn(job) for job in jobs], in `workers` processes at once when workers > 1. A small GRU's training
+    step is a chain of small ops that keeps about one core busy, so independent trainings side by side use
+    the other cores (docs/measurements/eval.md). Workers are spawned: JAX's threads do not survive fork."""
+    if workers <= 1 or len(jobs) <= 1:
+        return [fn(j) for j in jobs]
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=multiprocessing.get_context("spawn")) as pool:
+        return list(pool.map(fn, jobs))
 
 
 def curve_of(history: dict, floor: float | None) -> dict:

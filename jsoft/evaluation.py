@@ -21,16 +21,19 @@ from jsoft.api import MODEL_FPS as FPS
 # Models under test
 
 
-def regressor_model(params):
-    """A trained model (jsoft.load) as a model under test: descriptor and regressor in one jitted call."""
+@jax.jit
+def _predict(params, theta, trans, beta):
     from jsoft import api
 
-    @jax.jit
-    def predict(theta, trans, beta):
-        return api.apply(params, api.descriptor(params, theta, trans, FPS), beta)
+    return api.apply(params, api.descriptor(params, theta, trans, FPS), beta)
 
-    return lambda th, tr, b: np.asarray(predict(jnp.asarray(th, jnp.float32), jnp.asarray(tr, jnp.float32),
-                                                jnp.asarray(b, jnp.float32)))
+
+def regressor_model(params):
+    """A trained model (jsoft.load) as a model under test: descriptor and regressor in one jitted call,
+    params an argument so the seeds and rows of one architecture share its compilations (one per
+    sequence length)."""
+    return lambda th, tr, b: np.asarray(_predict(params, jnp.asarray(th, jnp.float32), jnp.asarray(tr, jnp.float32),
+                                                 jnp.asarray(b, jnp.float32)))
 
 
 def dyna_model(run, body, names, latent: int, seed: int, shape: str = "phi"):

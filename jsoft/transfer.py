@@ -140,14 +140,32 @@ def transfer(records, settings: dict, seed: int, ckpt_root: Path | None, resume:
     return new
 
 
+def _cache_key(settings: dict, seed: int) -> dict:
+    return {**{k: settings[k] for k in TRANSFER_SETTINGS}, "seed": seed}
+
+
+def transfer_cache(settings: dict, seed: int, folder: Path) -> Path:
+    """Where `cached_transfer` keeps the sequences of these settings and seed."""
+    key = _cache_key(settings, seed)
+    return Path(folder) / f"transferred-{hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:10]}.npz"
+
+
+def recode(new: list[dict], from_params: dict, to_params: dict) -> list[dict]:
+    """Transferred records re-expressed in another autoencoder's codes: z' = E'(D(z)). The transferred
+    offsets D(z) are data; a seed with its own autoencoder reads them through its own encoder."""
+    from jsoft.models import soft_ae
+
+    fn = jax.jit(lambda z: soft_ae.encode(to_params, soft_ae.decode(from_params, z)))
+    return [{**r, "z": np.asarray(fn(jnp.asarray(r["z"]))).astype(np.float32)} for r in new]
+
+
 def cached_transfer(records, settings: dict, seed: int, folder: Path, resume: bool = True) -> list[dict]:
     """`transfer`, stored in folder/transferred-<settings hash>.npz so every variant of a run that trains its
     subject regressors the same way reuses the same sequences (and variants that differ keep theirs)."""
     from jsoft.files import read_npz, save_npz
 
-    key = {k: settings[k] for k in TRANSFER_SETTINGS}
-    key["seed"] = seed
-    path = folder / f"transferred-{hashlib.sha1(json.dumps(key, sort_keys=True).encode()).hexdigest()[:10]}.npz"
+    key = _cache_key(settings, seed)
+    path = transfer_cache(settings, seed, folder)
     if resume and path.exists():
         d = read_npz(path, "transferred sequences written by motion transfer")
         meta = json.loads(str(d["meta"]))

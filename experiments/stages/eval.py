@@ -22,6 +22,7 @@ DEFAULTS = {
         "render_frames": 4,
         "gif_frames": 90,
         "runtime_rounds": 20,  # interleaved rounds of 10 calls for the runtime profile
+        "workers": 2,  # regressor rows trained side by side in this many processes (1: one after another)
     }
 }
 
@@ -64,6 +65,8 @@ def check_config(cfg: dict) -> str | None:
     unknown = [v for v in cfg["eval"]["variants"] if v not in VARIANTS]
     if unknown:
         return f"'eval.variants' has unknown {unknown} (expected some of {list(VARIANTS)})"
+    if cfg["eval"]["workers"] < 1:
+        return f"'eval.workers' = {cfg['eval']['workers']} (expected at least 1)"
     if cfg["eval"]["paper_epochs"] < 1:
         return f"'eval.paper_epochs' = {cfg['eval']['paper_epochs']} (expected at least 1)"
     return None
@@ -354,8 +357,7 @@ def run(args: argparse.Namespace) -> int:
     import os
     import platform
 
-    from experiments.common import (Timer, load_body, read_metrics, require, seed_dir, setup, train_regressor_variant,
-                                    training_records, update_metrics)
+    from experiments.common import Timer, load_body, read_metrics, require, seed_dir, setup, train_rows, update_metrics
     from jsoft import api, distributed
     from jsoft.data import names
     from jsoft.data.store import read_splits
@@ -387,22 +389,20 @@ def run(args: argparse.Namespace) -> int:
         models[f"dyna_{shape}"] = [fn]
         timings[f"dyna_{shape}_fit_s"] = t.s
     models.update({v: [] for v in e["variants"]})
+    paths, rows = {}, []
     for k in range(seeds):
-        records, redone = None, False  # seed k's records and transferred sequences, shared by its rows
         for variant in e["variants"]:
             over = variant_settings(cfg, variant)
             same = all(cfg["regress"][key] == v for key, v in over.items())
             folder = seed_dir(run_dir, k)
-            path = folder / "model.msgpack" if same else folder / "ablations" / variant / "model.msgpack"
+            paths[variant, k] = path = folder / "model.msgpack" if same else folder / "ablations" / variant / "model.msgpack"
             if not path.exists() or args.force and not (same and k == 0):
-                records = records or training_records(run_dir, cfg, body, k)
-                print(f"eval: training '{variant}' seed {k}", flush=True)
-                with Timer() as t:
-                    train_regressor_variant(run_dir, cfg, body, over, path.parent, force=args.force, records=records,
-                                            redo_transfer=args.force and not redone, k=k)
-                redone |= args.force and dict(cfg["regress"], **over)["transfer"]
-                timings[f"{variant}_seed{k}_train_s"] = t.s
-            params, _ = api.load(path)
+                rows.append({"name": f"{variant}_seed{k}", "overrides": over, "out_dir": path.parent, "k": k})
+    print("eval: ", end="")
+    timings.update(train_rows(run_dir, cfg, rows, args.force, e["workers"]))
+    for k in range(seeds):
+        for variant in e["variants"]:
+            params, _ = api.load(paths[variant, k])
             models[variant].append(regressor_model(params))
     if not distributed.is_main():  # the variants are trained on every process; one evaluates and writes
         return 0

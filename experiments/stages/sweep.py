@@ -5,7 +5,8 @@
 Every combination of the grids' values is one variant of the run's regress settings; it reuses the run's
 data, fit, autoencoder and pose encoder (their stages must have run), and is scored by
 `jsoft.evaluation.selection_score` (validation sequences, fitted protocol): test sequences are never
-read. A variant already trained under sweeps/<name>/ is scored again, not retrained (--force retrains).
+read. A variant already trained under sweeps/<name>/ is scored again, not retrained (--force retrains); variants
+train `--workers` at a time (`experiments.common.train_rows`).
 """
 from __future__ import annotations
 
@@ -21,6 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--grid", action="append", required=True, metavar="KEY=V1,V2,...",
                         help="a regress setting and its values (YAML scalars), e.g. regress.ar_order=0,2,4; repeatable")
     parser.add_argument("--name", default=None, help="sweep name (default: the grid keys joined by '+')")
+    parser.add_argument("--workers", type=int, default=2, help="variants trained side by side (default: %(default)s)")
 
 
 def parse_grid(specs: list[str]) -> dict[str, list]:
@@ -46,8 +48,7 @@ def variants(grid: dict[str, list]) -> list[dict]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from experiments.common import (Timer, load_body, require, resolve_config_path, setup, train_regressor_variant,
-                                    training_records)
+    from experiments.common import Timer, load_body, require, resolve_config_path, setup, train_rows
     from experiments.config import load_config
     from jsoft import api, distributed
     from jsoft.data.store import read_splits
@@ -66,26 +67,26 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(run_dir / "data" / "splits.json", "no validation sequences",
                          "a data split with validation subjects and motions (data.validation_subjects / validation_motions)")
     body = load_body(cfg)
-    records = None
-    rows = []
+    todo, settings = [], []
     for i, overrides in enumerate(variants(grid)):
-        # Each variant's settings are checked like a config file's (types, ranges) before it trains.
-        settings = load_config(resolve_config_path(args.config), {"regress": overrides})["regress"]
+        # Each variant's settings are checked like a config file's (types, ranges) before anything trains.
+        settings.append(load_config(resolve_config_path(args.config), {"regress": overrides})["regress"])
         out = run_dir / "sweeps" / name / str(i)
-        with Timer() as t:
-            if args.force or not (out / "model.msgpack").exists():
-                if records is None:
-                    records = training_records(run_dir, cfg, body)
-                print(f"sweep {name}: variant {i} {overrides}", flush=True)
-                train_regressor_variant(run_dir, cfg, body, overrides, out, force=args.force, records=records)
-            if not distributed.is_main():
-                continue
-            params, _ = api.load(out / "model.msgpack")
-            score = selection_score(run_dir, body, regressor_model(params), val)
-        rows.append({"variant": i, "overrides": overrides, "config": settings, "validation_mm": score, "wall_s": t.s})
-        print(f"sweep {name}: {overrides} -> validation {score:.3f} mm ({t.s:.0f} s)", flush=True)
+        if args.force or not (out / "model.msgpack").exists():
+            todo.append({"name": f"variant{i}", "overrides": overrides, "out_dir": out, "k": 0})
+    print(f"sweep {name}: ", end="")
+    timings = train_rows(run_dir, cfg, todo, args.force, args.workers)
     if not distributed.is_main():
         return 0
+    rows = []
+    for i, overrides in enumerate(variants(grid)):
+        with Timer() as t:
+            params, _ = api.load(run_dir / "sweeps" / name / str(i) / "model.msgpack")
+            score = selection_score(run_dir, body, regressor_model(params), val)
+        rows.append({"variant": i, "overrides": overrides, "config": settings[i], "validation_mm": score,
+                     "train_s": timings.get(f"variant{i}_train_s"), "score_s": t.s,
+                     "wall_s": (timings.get(f"variant{i}_train_s") or 0.0) + t.s})
+        print(f"sweep {name}: {overrides} -> validation {score:.3f} mm", flush=True)
     best = min(rows, key=lambda r: r["validation_mm"])
     record = {"name": name, "grid": grid, "score": "validation mean vertex error (mm), fitted protocol",
               "validation_sequences": val, "variants": rows, "best": best}
