@@ -4,10 +4,13 @@
     benchmark(frames=300, sequences=8)   # default body, synthetic running-like motion
     {'frames_per_s': ..., 'ms_per_frame': ..., 'compile_s': ..., 'bytes_per_sequence_frame': ..., ...}
 
+    benchmark(model="volume")            # the tetrahedral engine (jsoft.sim.volume), same motion
+
 The motion is synthetic (a bouncing, swaying root with swinging legs and arms) so the benchmark needs no
 mocap files; the simulator's cost does not depend on what the motion is. The suite runs it in a child
-process with a time limit (`bench_sim`). Timings on a shared CPU are pessimistic: other processes take
-cores away.
+process with a time limit (`bench_sim`), the surface model and then the volume model, whose numbers sit
+under "volume". Timings on a shared CPU are pessimistic: other processes take cores away (and cost the
+volume engine's many small parallel loops more, docs/measurements/volume.md).
 """
 from __future__ import annotations
 
@@ -20,6 +23,8 @@ import numpy as np
 from jsoft.bench.external import run_external
 from jsoft.bench.machine import peak_rss_mb
 from jsoft.bench.targets import TARGETS
+
+VOLUME_FRAMES_PER_S = 100.0  # the volume engine's target, output frames/s batched (issue 20)
 
 
 def synthetic_motion(body, frames: int, fps: float = 60.0, seed: int = 0, speed: float = 3.0):
@@ -47,12 +52,14 @@ def synthetic_motion(body, frames: int, fps: float = 60.0, seed: int = 0, speed:
 
 
 def benchmark(body=None, frames: int = 300, sequences: int = 8, substeps: int | None = None, repeats: int = 2,
-              config=None, verbose: bool = True) -> dict:
+              config=None, verbose: bool = True, model: str = "membrane") -> dict:
     """Simulated frames per second (all sequences together) on `body` (default: the embedded default body).
 
     Returns frames_per_s, ms_per_frame (per sequence-frame), compile_s (first call, compile included),
     bytes_per_sequence_frame (output vertices + offsets float32), state_bytes_per_sequence (the scan carry),
-    peak_rss_mb (the process's resident peak), vertices, substeps, sequences, cpu count.
+    peak_rss_mb (the process's resident peak), vertices, substeps, sequences, cpu count. model "volume":
+    the tetrahedral engine (config a VolumeConfig), frames_per_s counts output frames there (its target),
+    simulated_frames_per_s the lead-in too.
     """
     import jax
 
@@ -60,14 +67,23 @@ def benchmark(body=None, frames: int = 300, sequences: int = 8, substeps: int | 
     from jsoft.sim import Chunk, Job, SimConfig, Simulator
 
     body = jb.default() if body is None else body
-    cfg = config or SimConfig()
+    if model == "volume":
+        from jsoft.sim.volume import VolumeConfig, VolumeSimulator
+
+        cfg = config or VolumeConfig(chunk=30)  # 30 | frames + lead-in - 1 at the suite's sizes: no padded frames
+    else:
+        cfg = config or SimConfig()
     if substeps is not None:
         cfg = cfg.replace(substeps=int(substeps))
-    sim = Simulator(body, cfg, batch=sequences)
     rng = np.random.default_rng(0)
+    betas = (rng.normal(size=(sequences, body.num_betas)) * 0.8).astype(np.float32)
+    if model == "volume":  # it batches the sequences of one shape (one prefactored matrix): one body
+        betas[:] = betas[0]
+        sim = VolumeSimulator(body, cfg, batch=sequences, betas=betas[:1])
+    else:
+        sim = Simulator(body, cfg, batch=sequences)
     jobs = []
-    for i in range(sequences):
-        beta = (rng.normal(size=body.num_betas) * 0.8).astype(np.float32)
+    for i, beta in enumerate(betas):
         theta, trans = synthetic_motion(body, frames, cfg.fps, seed=i)
         jobs.append(Job(f"bench{i}", beta, theta, trans))
     # Shapes and motions are prepared on the host once; time only the stream (which includes that host work).
@@ -100,8 +116,19 @@ def benchmark(body=None, frames: int = 300, sequences: int = 8, substeps: int | 
         "peak_rss_mb": peak_rss_mb(),
         "cpus": os.cpu_count(),
         "backend": jax.default_backend(),
+        "model": model,
+        "load_average": os.getloadavg()[0],
     }
-    if verbose:
+    if model == "volume":  # its lead-in is simulated and dropped; the target counts output frames
+        simulated = sequences * (frames + cfg.burn_in)
+        out.update(frames_per_s=n / best, ms_per_frame=1000 * best / max(n, 1), simulated_frames_per_s=simulated / best,
+                   frames_per_cpu_s=n / min(cpu), iterations=cfg.iterations,
+                   free_nodes=int(sim.layout.free.sum()), tets=int(sim.layout.keep.sum()))
+    if verbose and model == "volume":
+        print(f"volume: {out['frames_per_s']:.1f} output frames/s ({out['simulated_frames_per_s']:.1f} simulated, "
+              f"lead-in included) on {out['tets']} tets, {cfg.substeps} substeps x {cfg.iterations} iterations, "
+              f"{sequences} sequences, compile {out['compile_s']:.1f} s, load {out['load_average']:.1f}")
+    elif verbose:
         print(f"{out['frames_per_s']:.0f} simulated frames/s ({out['ms_per_frame']:.2f} ms per frame; "
               f"{out['frames_per_cpu_s']:.0f} per CPU-second) on {v} vertices, "
               f"S = {cfg.substeps}, {sequences} sequences vmapped, compile {out['compile_s']:.1f} s; "
@@ -111,7 +138,14 @@ def benchmark(body=None, frames: int = 300, sequences: int = 8, substeps: int | 
 
 
 def bench_sim(frames: int = 120, sequences: int = 4, repeats: int = 1, *, timeout_s: float = 180.0,
-              progress: Callable[[str], None] = print) -> dict:
-    """`benchmark(...)` in a child process: simulated frames per second, all sequences together (target >= 250)."""
+              progress: Callable[[str], None] = print, volume_frames: int | None = 60, volume_sequences: int = 8) -> dict:
+    """`benchmark(...)` in a child process: simulated frames per second, all sequences together (target >= 250);
+    then the volume engine in a child of its own under "volume" (output frames/s, target 100), on
+    volume_frames frames (fewer than the surface model's, to keep the suite quick; None: skipped) of
+    volume_sequences sequences (its batch: 8 gave ~1.7x the throughput of 4, measured)."""
     kwargs = {"frames": frames, "sequences": sequences, "repeats": repeats, "verbose": False}
-    return run_external(__name__, kwargs, TARGETS["sim_frames_per_s"], timeout_s=timeout_s, progress=progress)
+    out = run_external(__name__, kwargs, TARGETS["sim_frames_per_s"], timeout_s=timeout_s, progress=progress)
+    if volume_frames:
+        kwargs = {**kwargs, "frames": int(volume_frames), "sequences": int(volume_sequences), "model": "volume"}
+        out["volume"] = run_external(__name__, kwargs, VOLUME_FRAMES_PER_S, timeout_s=timeout_s, progress=progress)
+    return out

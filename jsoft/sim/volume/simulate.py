@@ -51,7 +51,7 @@ class VolumeConfig:
     fold: thickness <= fold x the local convex curvature radius; repair: at most this fraction of the soft
     vertices may be made kinematic because a tet under them is inverted or flat at rest (more is an
     InputError); mass_damping alpha 1/s (15: zeta 0.24 at 5 Hz; it halves the substep sensitivity of
-    implicit Euler's own damping, measured), stiffness_damping beta s: Rayleigh; gamma, chebyshev, average:
+    implicit Euler's own damping, measured), stiffness_damping beta s: Rayleigh; gamma, chebyshev, polar, average:
     see `pd.Params` (average = the F-bar volume term, which blew up on the default body: off); gravity:
     the world-frame term about the rest-pose sag; burn_in: lead-in frames (the
     motion's point reflection about frame 0, as in the surface model) dropped from the output; chunk:
@@ -59,7 +59,8 @@ class VolumeConfig:
     region is not the infinite shear layer of that formula); max_speed: |v| above this (m/s) or a
     non-finite value is a blow-up; reach: a free node stays within reach x its tissue depth of its skinned
     place (`pd.project`; 0 = off); crease: per step, the free nodes of a tet whose volume ratio under pure
-    skinning falls below crease + 0.3 are pulled towards their skinned place, fully at crease (0 = off).
+    skinning falls below crease + 0.3 are pulled towards their skinned place, fully at crease (0 = off);
+    contact: the inner-body contact constraint of `pd.project` (off: an ablation).
     """
 
     layers: int = 1
@@ -76,6 +77,7 @@ class VolumeConfig:
     stiffness_damping: float = 0.0
     gamma: float = 1.0 / 3.0
     chebyshev: float = 0.8
+    polar: int = 2
     average: bool = False
     gravity: bool = True
     burn_in: int = 30
@@ -83,6 +85,7 @@ class VolumeConfig:
     max_speed: float = 30.0
     reach: float = 1.0
     crease: float = 0.5
+    contact: bool = True
 
     def replace(self, **kw) -> VolumeConfig:
         return dataclasses.replace(self, **kw)
@@ -90,7 +93,7 @@ class VolumeConfig:
     def params(self) -> pd.Params:
         return pd.Params(h=1.0 / (self.fps * self.substeps), iterations=self.iterations, alpha=self.mass_damping,
                          beta=self.stiffness_damping, gamma=self.gamma, chebyshev=self.chebyshev,
-                         average=self.average)
+                         polar=self.polar, average=self.average)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -291,7 +294,8 @@ def _frame(cfg: VolumeConfig, shape: Shape, state: State, inputs):
         pin = _pin(cfg, shape, _skinned_det(shape, xh)) if cfg.crease > 0 else jnp.zeros(x.shape[::2], x.dtype)
         axis = xhat_new - xk_new[shape.inner]  # from the inner surface out to the skinned node
         depth = jnp.sqrt(jnp.sum(axis * axis, axis=1))
-        hold = (xhat_new, pin, shape.reach, axis / jnp.maximum(depth, 1e-9)[:, None, :], depth)
+        hold = (xhat_new, pin, shape.reach, axis / jnp.maximum(depth, 1e-9)[:, None, :],
+                depth if cfg.contact else jnp.full_like(depth, 1e3))
         x, v, j, rot = pd.step(shape.sys, par, x, v, xk, xk_new, (xhat_new - xhat) / h, a_ext, rot, hold)
         return x, v, xk_new, xhat_new, j, rot
 
@@ -396,7 +400,7 @@ class VolumeSimulator:
         zero = np.zeros(body.num_betas)
         mean = self.tissue(zero)
         # One layout for every shape to be simulated (one compile): made valid for the mean shape and `betas`.
-        shapes = [zero] + [np.asarray(b, np.float64) for b in (betas or [])]
+        shapes = [zero] + [np.asarray(b, np.float64) for b in (() if betas is None else betas)]
         fleshes = [flesh_of(body, b, self.tissue(b), config, self.name) for b in shapes]
         self.layout = layout(fleshes, mean.soft, config, self.name)
         self._shapes: dict[bytes, Shape] = {}
