@@ -40,7 +40,9 @@ class Params(NamedTuple):
     estimate rho for the acceleration (0 = off), started after `delay` plain iterations; polar: rotation
     refinement steps per local step (warm-started, `extract_rotation`); average: the volume term uses det F
     averaged over the tet's nodes (F-bar, no locking, but not a projection: it blew up on the default body,
-    docs/measurements/volume.md), else the tet's own det F."""
+    docs/measurements/volume.md), else the tet's own det F; limit: the contact and reach constraints of
+    `project` also as PD energy terms, weight limit x m / h^2 per free node (0 = only the clamps after the
+    solve, which do not converge where they bind), the clamps then at slack x their bounds (a safety net)."""
 
     h: float
     iterations: int = 10
@@ -51,6 +53,8 @@ class Params(NamedTuple):
     delay: int = 2
     polar: int = 2
     average: bool = False
+    limit: float = 0.0
+    slack: float = 1.5
 
 
 class System(NamedTuple):
@@ -109,7 +113,7 @@ def build_system(rest_nodes, tets, num_free: int, mu, lam, density: float, param
     h = params.h
     lap = laplacian(tets, grad, w_s + w_v, n)[:num_free, :num_free].toarray()
     k = (1.0 + params.beta / h) * lap
-    k[np.diag_indices(num_free)] += node_mass[:num_free] * (1.0 + params.alpha * h) / h ** 2
+    k[np.diag_indices(num_free)] += node_mass[:num_free] * (1.0 + params.alpha * h + params.limit) / h ** 2
     k_inv = scipy.linalg.cho_solve(scipy.linalg.cho_factor(k), np.eye(num_free)) if num_free else k
     flat = tets.ravel()
     corner_table = incidence(flat, n)  # positions in flat, padded with 4T
@@ -286,22 +290,22 @@ def local_targets(sys: System, par: Params, x_all, r, live=None):
     return q, j, rr
 
 
-def project(x, hold):
+def project(x, hold, slack: float = 1.0, pin: bool = True):
     """The position constraints after a global solve, hold = (x^ (n_f, 3, N) skinned positions, pin (n_f, N)
     in [0, 1], reach (n_f,) m, normal (n_f, 3, N) unit skinned normals, depth (n_f, N) m), in this order:
     inner-body contact d.n >= -depth / 2 for d = x - x^ (a node may sink at most half-way to the inner
     surface it hangs on: the bone / muscle under the fat); the strain limit |d| <= reach (about one tissue
     depth); the pin x <- x^ + (1 - pin) d (1 = kinematic this step: the node sits on a tet that the
-    skinning itself crushes)."""
+    skinning itself crushes). slack scales the contact and reach bounds; pin False leaves the pin out."""
     if hold is None:
         return x
-    target, pin, reach, normal, depth = hold
+    target, weight, reach, normal, depth = hold
     d = x - target
     dn = jnp.sum(d * normal, axis=1)
-    d = d + normal * jnp.maximum(-0.5 * depth - dn, 0.0)[:, None, :]
+    d = d + normal * jnp.maximum(-0.5 * slack * depth - dn, 0.0)[:, None, :]
     norm = jnp.sqrt(jnp.sum(d * d, axis=1, keepdims=True))
-    d = d * jnp.minimum(1.0, reach[:, None, None] / jnp.maximum(norm, 1e-12))
-    return target + d * (1.0 - pin[:, None, :])
+    d = d * jnp.minimum(1.0, slack * reach[:, None, None] / jnp.maximum(norm, 1e-12))
+    return target + d * (1.0 - weight[:, None, :]) if pin else target + d
 
 
 def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r, hold=None):
@@ -335,8 +339,13 @@ def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r, hold=None):
         q, _, rot = local_targets(sys, par, jnp.concatenate([xf, xk_new]), rot, live)
         return [[q[i][j] + const[i][j] for j in range(3)] for i in range(3)], rot
 
+    w_limit = par.limit * m / (h * h)
+
     def solve(k, xf, x_prev, omega, q):  # the global step, the constraints, Chebyshev
-        x_hat = project(_solve(sys, b + node_forces(sys, q)), hold)
+        rhs = b + node_forces(sys, q)
+        if par.limit and hold is not None:  # the limits' PD term: pull towards the projection of the iterate
+            rhs = rhs + w_limit * project(xf, hold, pin=False)
+        x_hat = project(_solve(sys, rhs), hold, par.slack if par.limit and hold is not None else 1.0)
         if rho <= 0:
             return x_hat, omega
         omega = jnp.where(k < par.delay, 1.0, jnp.where(k == par.delay, 2.0 / (2.0 - rho * rho),

@@ -60,7 +60,8 @@ class VolumeConfig:
     non-finite value is a blow-up; reach: a free node stays within reach x its tissue depth of its skinned
     place (`pd.project`; 0 = off); crease: per step, the free nodes of a tet whose volume ratio under pure
     skinning falls below crease + 0.3 are pulled towards their skinned place, fully at crease (0 = off);
-    contact: the inner-body contact constraint of `pd.project` (off: an ablation).
+    contact: the inner-body contact constraint of `pd.project` (off: an ablation); limit: contact and reach
+    also as PD energy terms of weight limit x m / h^2 (`pd.Params.limit`; 0 = clamps only).
     """
 
     layers: int = 1
@@ -86,6 +87,7 @@ class VolumeConfig:
     reach: float = 1.0
     crease: float = 0.5
     contact: bool = True
+    limit: float = 0.0
 
     def replace(self, **kw) -> VolumeConfig:
         return dataclasses.replace(self, **kw)
@@ -93,7 +95,7 @@ class VolumeConfig:
     def params(self) -> pd.Params:
         return pd.Params(h=1.0 / (self.fps * self.substeps), iterations=self.iterations, alpha=self.mass_damping,
                          beta=self.stiffness_damping, gamma=self.gamma, chebyshev=self.chebyshev,
-                         polar=self.polar, average=self.average)
+                         polar=self.polar, average=self.average, limit=self.limit)
 
 
 # ---------------------------------------------------------------------------------------------------
