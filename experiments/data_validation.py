@@ -134,9 +134,8 @@ def validate_dataset(run_dir, body, splits: dict, config=None, out_dir=None, plo
             if average:
                 whole_body.append(float(mag.mean()))
             if cat in ("walk", "run"):
-                fr, pw = spectrum(u[:, soft_mask], fps)
-                spectra.setdefault(cat, []).append(pw.reshape(len(fr), -1).sum(1))
-                spectra.setdefault("freqs", fr)
+                fr, pw = spectrum(u[:, soft_mask], fps)  # a clip shorter than a segment has a coarser grid
+                spectra.setdefault(cat, []).append((fr, pw.reshape(len(fr), -1).sum(1)))
             if len(strain) < 4:  # round trip on a few sequences: LBS(v + Delta) = x
                 posed = np.asarray(pose_offsets(t["beta"], t["theta"], t["trans"], t["offsets"]))
                 round_trip = max(round_trip, 1000.0 * float(np.abs(posed - verts).max()))
@@ -176,12 +175,11 @@ def validate_dataset(run_dir, body, splits: dict, config=None, out_dir=None, plo
     tgt["round_trip_max_mm"] = judged("round_trip_max_mm", round_trip)
     if strain and np.isfinite(strain).any():
         tgt["strain_limit_fraction"] = judged("strain_limit_fraction", np.nanmean(strain))
-    freqs = spectra.pop("freqs", None)
-    if freqs is not None:
+    if spectra:
         for cat, pws in spectra.items():
-            n = min(len(p) for p in pws)
-            pw = np.mean([p[:n] for p in pws], 0)
-            fr = freqs[:n]
+            # Each sequence's power density (a fraction of its total per Hz), on the finest grid of the category.
+            fr = max((f for f, _ in pws), key=len)
+            pw = np.mean([np.interp(fr, f, p / max(p.sum() * (f[1] - f[0]), 1e-30)) for f, p in pws], 0)
             peaks = [int(i) for i in np.argsort(pw)[::-1] if 0 < i < len(pw) - 1 and pw[i] >= pw[i - 1] and pw[i] >= pw[i + 1]][:4]
             ds[f"{cat}_spectrum_peaks_hz"] = sorted(float(fr[i]) for i in peaks)
             tgt[f"energy_above_15hz_{cat}"] = judged("energy_above_15hz", band_fraction(fr, pw, 15.0))
