@@ -107,7 +107,7 @@ def load_run(run: Path | None):
 
     if run is None:
         import jsoft.body
-        from jsoft.pretrained import pretrained
+        from jsoft.shipped import pretrained
 
         params, meta = pretrained()
         return params, meta, jsoft.body.default()

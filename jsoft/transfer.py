@@ -23,7 +23,7 @@ from jsoft.data.sequences import with_gamma, windows
 
 # What the transferred sequences depend on besides the records (and the seed): a cache is valid for these.
 TRANSFER_SETTINGS = ("hidden", "window", "warmup", "stride", "learning_rate", "clip_norm", "betas",
-                     "subject_epochs", "subject_batch_size", "transfer_per_subject", "ar_order")
+                     "subject_epochs", "subject_batch_size", "transfer_per_subject")
 _CACHED = ("gamma_bar", "gamma_raw", "beta", "z", "mask")
 
 
@@ -101,7 +101,7 @@ def predict_codes(params, gamma, beta) -> np.ndarray:
 def transfer(records, settings: dict, seed: int, ckpt_root: Path | None, resume: bool = True) -> list[dict]:
     """Motion transfer: subject B performing every other subject's motions, predicted by R_B.
 
-    For each training subject B a subject-specific regressor R_B (on theta_bar descriptors) is trained on
+    For each training subject B a subject-specific regressor R_B (GRU alone, on theta_bar descriptors) is trained on
     B's own sequences; it then maps the descriptor of each motion that B never performed (captured on
     another subject A) to B's soft-tissue codes. The new sequences pair A's motion with B's shape, so the
     final regressor cannot tie a shape to one subject's motion style. Returns records with both
@@ -111,6 +111,10 @@ def transfer(records, settings: dict, seed: int, ckpt_root: Path | None, resume:
     performing '09_10-mirror' only among copies, not against a captured '09_10-mirror' sequence.
     """
     subjects = sorted({r["subject"] for r in records})
+    # R_B is the paper's regressor, the GRU alone, whatever the final model's AR order: on one subject's
+    # 12-20 windows the AR path's least squares is unstable for ridge weights up to 1 at 3 of the default
+    # run's 8 training subjects, and its training diverged (docs/measurements/regress.md).
+    settings = {**settings, "ar_order": 0}
     bar = with_gamma(records, raw_theta=False)
     motion = lambda r: (r["motion"], r["mirror"])  # noqa: E731
     new = []

@@ -11,7 +11,8 @@ from jsoft.errors import InputError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--run", default="runs/default", help="run folder with model.msgpack (default: %(default)s)")
+    parser.add_argument("--run", default=None,
+                        help="run folder with model.msgpack (default: the model shipped with jsoft, jsoft.pretrained())")
     parser.add_argument("--port", type=int, default=8080, help="HTTP / websocket port (default: %(default)s)")
     parser.add_argument("--host", default="127.0.0.1",
                         help="address to listen on (default: %(default)s: this machine only)")
@@ -31,7 +32,7 @@ def run(args: argparse.Namespace) -> int:
     from jsoft import motion
     from jsoft.viz import viewer
 
-    params, _, body = load_run(Path(args.run))
+    params, _, body = load_run(Path(args.run) if args.run else None)
     folder = motion.clips_folder(args.clips, motion.CLIP_SUFFIXES)  # --clips, $JSOFT_MOCAP or the shipped clips
     paths = {motion.clip_name(p): p for p in motion.motion_files(folder)}
     first = args.clip or next(iter(paths))

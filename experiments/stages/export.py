@@ -14,7 +14,8 @@ FORMATS = ("ply", "obj", "pc2", "glb", "usd", "onnx")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--run", required=True, help="run folder with model.msgpack (and config.yaml for its body)")
+    parser.add_argument("--run", default=None, help="run folder with model.msgpack (and config.yaml for its body); "
+                        "default: the model shipped with jsoft (jsoft.pretrained(), the embedded default body)")
     parser.add_argument("--motion", required=True,
                         help="motion clip: BVH (.bvh, .bvh.gz), AMASS .npz, a .npz of theta/trans/fps, or a clip"
                              " name such as 02_01 ($JSOFT_MOCAP or the clips shipped in jsoft/motion/clips)")
@@ -77,7 +78,7 @@ def run(args: argparse.Namespace) -> int:
 
     from experiments.common import load_run
 
-    params, meta, body = load_run(Path(args.run))
+    params, meta, body = load_run(Path(args.run) if args.run else None)
     beta = parse_beta(args.beta, body.num_betas)
     clip = motion.find_clip(args.motion)
     theta, trans = motion.read_motion(clip, body, beta, fps, args.frames)

@@ -131,13 +131,16 @@ def _ar_step(params, w, past, u):
     return z, jnp.concatenate([z[..., None, :], past[..., :-1, :]], -2)
 
 
-def init_autoregression(params, data, ridges=(1e-3, 1e-2, 1e-1, 1.0), max_radius: float = 0.995):
+def init_autoregression(params, data, ridges=(1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0), max_radius: float = 0.995):
     """Fit the autoregressive path (A, B, c) by ridge least squares; returns (params, report).
 
     data: training windows {"gamma" (N, W, D), "beta" (N, B), "z" (N, W, L), "mask" (N, W)}. The rows
     are teacher-forced (true past codes); each ridge weight's model then runs free (feeding itself, GRU
     output zero) over the windows and the one with the smallest masked code error wins, among those
     whose autoregression is stable (companion spectral radius < max_radius) at every training shape.
+    The weights reach 100 x the Gram matrix's mean diagonal: with few training bodies the shape-linear
+    family can be unstable at a corner of the training box for every weight up to 1 (the default data of
+    issue 21's split), and a heavier ridge shrinks A towards zero, where the family is stable.
     """
     order = ar_order(params)
     g, bn = (np.asarray(x, np.float64) for x in _normalised(params, data["gamma"], data["beta"]))

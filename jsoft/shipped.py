@@ -5,12 +5,12 @@
 
 The file (`jsoft/models/assets/default-model.msgpack`) is written from a finished run by
 
-    python -m jsoft.pretrained runs/default
+    python -m jsoft.shipped runs/default
 
 Its weights are stored in float16 with one float32 scale per output column (half the bytes of float32;
 float16 alone would flush the decoder's ~1e-5 m weights to subnormals) and come back as float32; the
 offset difference this storage makes is measured when the file is written and kept in its meta
-(`storage.max_offset_error_mm`).
+(`storage.max_offset_error_mm`, beside the largest offset `storage.max_offset_mm`).
 """
 from __future__ import annotations
 
@@ -62,21 +62,21 @@ def pretrained(path: str | Path | None = None):
 
     path = Path(path or ASSET)
     if not path.is_file():
-        raise InputError(path, "no shipped model file", "reinstall jsoft, or write one: python -m jsoft.pretrained runs/default")
+        raise InputError(path, "no shipped model file", "reinstall jsoft, or write one: python -m jsoft.shipped runs/default")
     stored, meta = checkpoint.load(path)
     if not isinstance(meta.get("storage"), dict) or meta["storage"].get("kind") != "float16-scaled":
-        raise InputError(path, "not a pretrained-model file", "a file written by python -m jsoft.pretrained RUN")
+        raise InputError(path, "not a pretrained-model file", "a file written by python -m jsoft.shipped RUN")
     params = unpack(stored)
     missing = [k for k in ("regressor", "soft_ae") if k not in params]
     if missing:
-        raise InputError(path, f"pretrained model has no {missing} params", "a file written by python -m jsoft.pretrained RUN")
+        raise InputError(path, f"pretrained model has no {missing} params", "a file written by python -m jsoft.shipped RUN")
     _check_finite_params(params, path)
     return jax.tree_util.tree_map(jnp.asarray, params), meta
 
 
-def storage_error_mm(params, stored, body, clip: str = "09_10", frames: int = 300) -> float:
-    """Largest offset difference (mm) between the float32 model and its stored form on a shipped clip
-    (mean shape and beta[1] = -2, the heaviest test body's fat)."""
+def storage_error_mm(params, stored, body, clip: str = "09_10", frames: int = 300) -> tuple[float, float]:
+    """(largest offset difference, largest offset) in mm between the float32 model and its stored form on a
+    shipped clip (mean shape and beta[1] = -2, the heaviest test body's fat)."""
     import jax.numpy as jnp
 
     from jsoft import api, motion
@@ -85,13 +85,14 @@ def storage_error_mm(params, stored, body, clip: str = "09_10", frames: int = 30
     theta, trans, fps = motion.retarget(motion.load_for_body(files[clip], body), body, np.zeros(body.num_betas, np.float32))
     theta, trans = motion.resample(theta, trans, fps, api.MODEL_FPS)
     theta, trans = jnp.asarray(theta[:frames]), jnp.asarray(trans[:frames])
-    worst = 0.0
+    worst, top = 0.0, 0.0
     for b1 in (0.0, -2.0):
         beta = jnp.zeros(api.num_betas(params)).at[1].set(b1)
         run = jax.jit(lambda p: api.apply(p, api.descriptor(p, theta, trans, api.MODEL_FPS), beta))
         a, b = np.asarray(run(params)), np.asarray(run(jax.tree_util.tree_map(jnp.asarray, unpack(stored))))
         worst = max(worst, float(np.abs(a - b).max()) * 1000.0)
-    return worst
+        top = max(top, float(np.linalg.norm(a, axis=-1).max()) * 1000.0)
+    return worst, top
 
 
 def write(run: str | Path, out: str | Path = ASSET) -> dict:
@@ -111,36 +112,40 @@ def write(run: str | Path, out: str | Path = ASSET) -> dict:
     if cfg.get("body", "default") != "default":
         raise InputError(run, f"trained on body {cfg.get('body')!r}", "a run on the embedded default body (the shipped model's)")
     stored = pack(jax.tree_util.tree_map(np.asarray, params))
+    error, largest = storage_error_mm(params, stored, default())
     try:
         commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                                 cwd=Path(__file__).parent, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         commit = None
     data = metrics.get("data", {})
+    counts = {k: len(v) if isinstance(v, list) else v for k, v in (data.get("sequences") or {}).items()}
     scores = {name: {m: v.get("all", {}).get("mean") for m, v in part.get("models", {}).items() if m in ("ours", "zero")}
               for name, part in metrics.get("eval", {}).get("protocols", {}).items()}
     meta = {**meta, "model_format": meta.get("format"), "format": "jsoft-pretrained-1",
             "storage": {"kind": "float16-scaled", "min_size": MIN_SIZE,
-                        "max_offset_error_mm": storage_error_mm(params, stored, default())},
+                        "max_offset_error_mm": error, "max_offset_mm": largest},
             "provenance": {"run": run.name, "commit": commit, "written": datetime.date.today().isoformat(),
                            "config": cfg, "data": {"engine": data.get("model", "membrane"),
-                                                   "sequences": data.get("sequences"), "frames": data.get("frames"),
+                                                   "sequences": counts, "frames": data.get("frames"),
                                                    "truth_offset_mm": data.get("truth_offset_mm")},
                            "eval_all_mm": scores, "seeds": metrics.get("eval", {}).get("seeds"),
                            "regenerate": "python -m experiments.run all --config experiments/configs/default.yaml "
-                                         "&& python -m jsoft.pretrained runs/default"}}
+                                         "&& python -m jsoft.shipped runs/default"}}
     checkpoint.save(out, stored, meta)
     return meta
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m jsoft.pretrained", description=write.__doc__)
+    parser = argparse.ArgumentParser(prog="python -m jsoft.shipped", description=write.__doc__)
     parser.add_argument("run", help="finished run folder (model.msgpack, config.yaml, metrics.json)")
     parser.add_argument("--out", default=str(ASSET), help="file to write (default: the package's shipped model)")
     args = parser.parse_args(argv)
     meta = write(args.run, args.out)
     size = Path(args.out).stat().st_size / 1e6
-    print(f"{args.out}: {size:.1f} MB, storage max offset difference {meta['storage']['max_offset_error_mm']:.4f} mm")
+    st = meta["storage"]
+    print(f"{args.out}: {size:.1f} MB; float16 storage changes the offsets by at most {st['max_offset_error_mm']:.4f} mm "
+          f"(largest offset {st['max_offset_mm']:.1f} mm)")
     return 0
 
 
