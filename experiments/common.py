@@ -8,6 +8,8 @@ import os
 import time
 from pathlib import Path
 
+import numpy as np
+
 from experiments.config import dump, load_config
 from jsoft.errors import InputError, StageOrderError
 from jsoft.files import write_json, write_text
@@ -140,16 +142,44 @@ def seed_of(cfg: dict, k: int) -> int:
     return cfg["seed"] + k
 
 
+_RECORD_ARRAYS = ("gamma_bar", "gamma_raw", "beta", "z", "mask")
+
+
 def training_records(run: Path, cfg: dict, body, k: int = 0) -> list[dict]:
-    """The regressor's training records (`jsoft.data.sequences.sequence_records`) under seed k's autoencoder."""
+    """The regressor's training records (`jsoft.data.sequences.sequence_records`) under seed k's autoencoder,
+    cached in seed k's logs/ (every row of a seed reads them; valid while the training names, the mirror
+    setting and the autoencoder and pose encoder files are the same)."""
     from jsoft import api
     from jsoft.data.sequences import sequence_records
     from jsoft.data.store import read_splits
+    from jsoft.files import read_npz, save_npz
 
-    soft_params, _ = api.load(seed_dir(run, k) / "soft_ae.msgpack")
-    pose_params, _ = api.load(Path(run) / "pose_ae.msgpack")
-    return sequence_records(run, read_splits(run)["sequences"]["train"], body, soft_params, pose_params,
-                            cfg["regress"]["mirror"])
+    run, mirror = Path(run), cfg["regress"]["mirror"]
+    names = read_splits(run)["sequences"]["train"]
+    files = [seed_dir(run, k) / "soft_ae.msgpack", run / "pose_ae.msgpack"]
+    key = {"names": names, "mirror": mirror, "files": [[f.name, f.stat().st_size, f.stat().st_mtime_ns] for f in files]}
+    path = seed_dir(run, k) / "logs" / f"records{'' if mirror else '_nomirror'}.npz"
+    if path.exists():
+        d = read_npz(path, "cached regressor training records")
+        meta = json.loads(str(d["meta"]))
+        if meta.get("key") == key:
+            return [{**info, **{a: d[f"{i}_{a}"] for a in _RECORD_ARRAYS}} for i, info in enumerate(meta["records"])]
+    soft_params, _ = api.load(files[0])
+    pose_params, _ = api.load(files[1])
+    out = sequence_records(run, names, body, soft_params, pose_params, mirror)
+    arrays = {f"{i}_{a}": r[a] for i, r in enumerate(out) for a in _RECORD_ARRAYS}
+    arrays["meta"] = np.asarray(json.dumps({"key": key, "records": [
+        {f: r[f] for f in ("name", "subject", "motion", "mirror")} for r in out]}))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_npz(path, arrays, compressed=False)
+    return out
+
+
+def records_job(job: dict) -> float:
+    """Seed k's training records written to their cache (job: run, cfg, k)."""
+    with Timer() as t:
+        training_records(Path(job["run"]), job["cfg"], load_body(job["cfg"]), job["k"])
+    return t.s
 
 
 def train_regressor_variant(run: Path, cfg: dict, body, overrides: dict | None = None, out_dir: Path | None = None,
@@ -275,6 +305,9 @@ def train_rows(run: Path, cfg: dict, rows: list[dict], force: bool, workers: int
     print(f"{len(transfers)} motion transfer(s), then {len(jobs)} regressor row(s), {max(min(workers, len(jobs)), 1)} at a time",
           flush=True)
     out = {}
+    with Timer() as t:  # each seed's records once (the rows of a seed read them from the cache)
+        run_jobs(records_job, [{"run": str(run), "cfg": cfg, "k": k} for k in sorted({row["k"] for row in rows})], workers)
+    out["records_s"] = t.s
     with Timer() as t:
         run_jobs(transfer_job, list(transfers.values()), workers)
     out["transfer_s"] = t.s
