@@ -333,7 +333,7 @@ def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r, hold=None):
 
     rho = par.chebyshev
 
-    live = jnp.isfinite(v[0, 0, 0])  # the `fence` predicate: traced, its value does not matter
+    live = jnp.any(jnp.isfinite(v[:1]))  # the `fence` predicate: traced, its value does not matter (n_f = 0 too)
 
     def local(xf, rot):  # the weighted targets plus the kinematic nodes' constant part
         q, _, rot = local_targets(sys, par, jnp.concatenate([xf, xk_new]), rot, live)
