@@ -7,7 +7,7 @@ The file (`jsoft/models/assets/default-model.msgpack`) is written from a finishe
 
     python -m jsoft.shipped runs/default
 
-Its weights are stored in float16 with one float32 scale per output column (half the bytes of float32;
+The pose autoencoder keeps only what the descriptor reads (E_pose and its statistics). Its weights are stored in float16 with one float32 scale per output column (half the bytes of float32;
 float16 alone would flush the decoder's ~1e-5 m weights to subnormals) and come back as float32; the
 offset difference this storage makes is measured when the file is written and kept in its meta
 (`storage.max_offset_error_mm`, beside the largest offset `storage.max_offset_mm`).
@@ -26,6 +26,7 @@ import numpy as np
 
 ASSET = Path(__file__).parent / "models" / "assets" / "default-model.msgpack"
 _SCALED = "__float16_scaled__"
+INFERENCE_POSE_KEYS = ("e_pose", "pose_norm", "coef_scale")
 MIN_SIZE = 4096  # smaller leaves (biases, statistics) stay float32: they are a few kB in all
 
 
@@ -111,6 +112,10 @@ def write(run: str | Path, out: str | Path = ASSET) -> dict:
     cfg = yaml.safe_load((run / "config.yaml").read_text()) if (run / "config.yaml").is_file() else {}
     if cfg.get("body", "default") != "default":
         raise InputError(run, f"trained on body {cfg.get('body')!r}", "a run on the embedded default body (the shipped model's)")
+    # The pose autoencoder's mesh branches (E_mesh, D_mesh and the mesh basis, 7.7 MB) only train it:
+    # the descriptor reads E_pose and the pose statistics.
+    if "pose_ae" in params:
+        params = {**params, "pose_ae": {k: v for k, v in params["pose_ae"].items() if k in INFERENCE_POSE_KEYS}}
     stored = pack(jax.tree_util.tree_map(np.asarray, params))
     error, largest = storage_error_mm(params, stored, default())
     try:

@@ -21,11 +21,12 @@ FRAMES = 600
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
-    """An untrained default-size model on the default body, its .onnx / .json, and 600 frames of 01_01."""
-    from jsoft import bench, motion
+    """The shipped trained default model (jsoft.pretrained) on the default body, its .onnx / .json, and
+    600 frames of 01_01."""
+    from jsoft import motion
 
     body = jsoft.body.default()
-    params = bench.build_model(body)
+    params, _ = jsoft.pretrained()
     path = tmp_path_factory.mktemp("onnx") / "soft.onnx"
     jsoft.export.onnx(params, path, body=body)
     theta, trans = motion.read_motion(motion.find_clip("01_01"), body, None, 60.0, FRAMES)
@@ -38,7 +39,7 @@ def test_onnx_matches_stream_step_on_a_clip(exported):
     meta = json.loads(path.with_suffix(".json").read_text())
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     beta = np.zeros(meta["num_betas"], np.float32)
-    beta[:3] = [0.5, -1.0, 1.0]
+    beta[:2] = [0.5, -1.0]  # the shipped model reads the first 2 shape parameters
     step = jax.jit(jsoft.stream_step)
     carry = jsoft.stream_init(params)
     feeds = {c["input"]: np.zeros(i["shape"], i["dtype"]) for c, i in zip(meta["carry"], meta["inputs"][3:])}
