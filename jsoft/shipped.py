@@ -7,7 +7,7 @@ The file (`jsoft/models/assets/default-model.msgpack`) is written from a finishe
 
     python -m jsoft.shipped runs/default
 
-The pose autoencoder keeps only what the descriptor reads (E_pose and its statistics). Its weights are stored in float16 with one float32 scale per output column (half the bytes of float32;
+Only what inference reads is kept (`inference_part`: no pose mesh branches, no soft-tissue encoder). Its weights are stored in float16 with one float32 scale per output column (half the bytes of float32;
 float16 alone would flush the decoder's ~1e-5 m weights to subnormals) and come back as float32; the
 offset difference this storage makes is measured when the file is written and kept in its meta
 (`storage.max_offset_error_mm`, beside the largest offset `storage.max_offset_mm`).
@@ -26,7 +26,9 @@ import numpy as np
 
 ASSET = Path(__file__).parent / "models" / "assets" / "default-model.msgpack"
 _SCALED = "__float16_scaled__"
-INFERENCE_POSE_KEYS = ("e_pose", "pose_norm", "coef_scale")
+# What inference reads of each network (the rest only trains them): the descriptor reads E_pose and the
+# pose statistics, not E_mesh / D_mesh / the mesh basis; apply decodes codes, never encodes offsets.
+INFERENCE_KEYS = {"pose_ae": ("e_pose", "pose_norm", "coef_scale"), "soft_ae": ("decoder", "norm")}
 MIN_SIZE = 4096  # smaller leaves (biases, statistics) stay float32: they are a few kB in all
 
 
@@ -49,6 +51,12 @@ def unpack(tree) -> dict:
             return np.asarray(tree[_SCALED], np.float32) * np.asarray(tree["scale"], np.float32)
         return {k: unpack(v) for k, v in tree.items()}
     return tree
+
+
+def inference_part(params) -> dict:
+    """The model without what only training reads (`INFERENCE_KEYS`): the same offsets, 7.7 + 4.6 MB less."""
+    return {net: ({k: v for k, v in part.items() if k in INFERENCE_KEYS[net]} if net in INFERENCE_KEYS else part)
+            for net, part in params.items()}
 
 
 def pretrained(path: str | Path | None = None):
@@ -112,10 +120,7 @@ def write(run: str | Path, out: str | Path = ASSET) -> dict:
     cfg = yaml.safe_load((run / "config.yaml").read_text()) if (run / "config.yaml").is_file() else {}
     if cfg.get("body", "default") != "default":
         raise InputError(run, f"trained on body {cfg.get('body')!r}", "a run on the embedded default body (the shipped model's)")
-    # The pose autoencoder's mesh branches (E_mesh, D_mesh and the mesh basis, 7.7 MB) only train it:
-    # the descriptor reads E_pose and the pose statistics.
-    if "pose_ae" in params:
-        params = {**params, "pose_ae": {k: v for k, v in params["pose_ae"].items() if k in INFERENCE_POSE_KEYS}}
+    params = inference_part(params)
     stored = pack(jax.tree_util.tree_map(np.asarray, params))
     error, largest = storage_error_mm(params, stored, default())
     try:

@@ -5,7 +5,7 @@ import yaml
 
 import jsoft
 from jsoft import api
-from jsoft.shipped import INFERENCE_POSE_KEYS, pack, unpack, write
+from jsoft.shipped import INFERENCE_KEYS, pack, unpack, write
 
 
 def test_storage_keeps_each_column_to_float16_precision_of_its_own_scale():
@@ -33,9 +33,9 @@ def test_written_model_loads_back_with_its_provenance(tmp_path):
     meta = write(run, tmp_path / "shipped.msgpack")
     got, meta2 = jsoft.pretrained(tmp_path / "shipped.msgpack")
     assert meta2["provenance"]["config"]["body"] == "default" and meta2["storage"] == meta["storage"]
-    # The pose autoencoder keeps only what the descriptor reads; everything kept comes back to float16 precision.
-    assert set(got["pose_ae"]) == set(INFERENCE_POSE_KEYS) and set(got) == set(params)
-    kept = {**params, "pose_ae": {k: params["pose_ae"][k] for k in INFERENCE_POSE_KEYS}}
+    # Only what inference reads is kept; everything kept comes back to float16 precision.
+    assert set(got) == set(params) and all(set(got[n]) == set(INFERENCE_KEYS[n]) for n in INFERENCE_KEYS)
+    kept = {n: {k: part[k] for k in INFERENCE_KEYS[n]} if n in INFERENCE_KEYS else part for n, part in params.items()}
     for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(kept)):
         a, b = np.asarray(a), np.asarray(b)
         assert a.shape == b.shape and a.dtype == b.dtype and np.abs(a - b).max() <= 1e-3 * max(np.abs(b).max(), 1e-12)

@@ -119,8 +119,8 @@ def _build(k_enc: Array, k_dec: Array, comps: Array, variance: Array, mean: Arra
 
 
 def latent_size(params: dict) -> int:
-    """L, the size of the soft-tissue codes."""
-    return params["encoder"]["down"]["w"].shape[1]
+    """L, the size of the soft-tissue codes (read from the decoder, which every model has)."""
+    return params["decoder"]["up"]["w"].shape[0]
 
 
 def num_vertices(params: dict) -> int:
