@@ -8,8 +8,6 @@ import os
 import time
 from pathlib import Path
 
-import numpy as np
-
 from experiments.config import dump, load_config
 from jsoft.errors import InputError, StageOrderError
 from jsoft.files import write_json, write_text
@@ -142,36 +140,23 @@ def seed_of(cfg: dict, k: int) -> int:
     return cfg["seed"] + k
 
 
-_RECORD_ARRAYS = ("gamma_bar", "gamma_raw", "beta", "z", "mask")
-
-
 def training_records(run: Path, cfg: dict, body, k: int = 0) -> list[dict]:
     """The regressor's training records (`jsoft.data.sequences.sequence_records`) under seed k's autoencoder,
     cached in seed k's logs/ (every row of a seed reads them; valid while the training names, the mirror
     setting and the autoencoder and pose encoder files are the same)."""
     from jsoft import api
-    from jsoft.data.sequences import sequence_records
+    from jsoft.data.sequences import load_records, save_records, sequence_records
     from jsoft.data.store import read_splits
-    from jsoft.files import read_npz, save_npz
 
     run, mirror = Path(run), cfg["regress"]["mirror"]
     names = read_splits(run)["sequences"]["train"]
     files = [seed_dir(run, k) / "soft_ae.msgpack", run / "pose_ae.msgpack"]
     key = {"names": names, "mirror": mirror, "files": [[f.name, f.stat().st_size, f.stat().st_mtime_ns] for f in files]}
     path = seed_dir(run, k) / "logs" / f"records{'' if mirror else '_nomirror'}.npz"
-    if path.exists():
-        d = read_npz(path, "cached regressor training records")
-        meta = json.loads(str(d["meta"]))
-        if meta.get("key") == key:
-            return [{**info, **{a: d[f"{i}_{a}"] for a in _RECORD_ARRAYS}} for i, info in enumerate(meta["records"])]
-    soft_params, _ = api.load(files[0])
-    pose_params, _ = api.load(files[1])
-    out = sequence_records(run, names, body, soft_params, pose_params, mirror)
-    arrays = {f"{i}_{a}": r[a] for i, r in enumerate(out) for a in _RECORD_ARRAYS}
-    arrays["meta"] = np.asarray(json.dumps({"key": key, "records": [
-        {f: r[f] for f in ("name", "subject", "motion", "mirror")} for r in out]}))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    save_npz(path, arrays, compressed=False)
+    out = load_records(path, key)
+    if out is None:
+        out = sequence_records(run, names, body, api.load(files[0])[0], api.load(files[1])[0], mirror)
+        save_records(path, out, key)
     return out
 
 
@@ -208,7 +193,7 @@ def train_regressor_variant(run: Path, cfg: dict, body, overrides: dict | None =
         if not rcfg["mirror"]:
             records = [r for r in records if not r["mirror"]]
     with Timer() as t_transfer:
-        extra = shared_transfer(run, cfg, body, rcfg, k, records, soft_params,
+        extra = shared_transfer(run, cfg, body, rcfg, k, soft_params,
                                 redo=force if redo_transfer is None else redo_transfer) if rcfg["transfer"] else []
     validate, zero = None, None
     if curves:
@@ -245,22 +230,21 @@ def transfer_folder(run: Path, rcfg: dict) -> Path:
     return seed_dir(run, 0) / "logs" / f"transfer{'' if rcfg['mirror'] else '_nomirror'}"
 
 
-def shared_transfer(run: Path, cfg: dict, body, rcfg: dict, k: int, records, soft_params, redo: bool) -> list[dict]:
-    """The transferred sequences of regress settings rcfg, in seed k's codes. Motion transfer is data
-    augmentation: its subject regressors are trained once per run and settings, with seed 0's autoencoder
-    and random seed, and every other seed reads the same transferred offsets through its own encoder
-    (`jsoft.transfer.recode`), as it shares the simulated data and the fit. redo retrains seed 0's."""
+def shared_transfer(run: Path, cfg: dict, body, rcfg: dict, k: int, soft_params=None, redo: bool = False) -> list[dict]:
+    """The transferred sequences of regress settings rcfg, in seed k's codes (soft_params: seed k's
+    autoencoder; unused for seed 0). Motion transfer is data augmentation: its subject regressors are
+    trained once per run and settings, with seed 0's records and random seed, and every other seed reads
+    the same transferred offsets through its own encoder (`jsoft.transfer.recode`), as it shares the
+    simulated data and the fit. redo retrains seed 0's."""
     from jsoft import api
     from jsoft.transfer import cached_transfer, recode, transfer_cache
 
-    folder = transfer_folder(run, rcfg)
-    if k == 0:
-        return cached_transfer(records, rcfg, seed_of(cfg, 0), folder, resume=not redo)
-    if not transfer_cache(rcfg, seed_of(cfg, 0), folder).exists():
-        base = training_records(run, dict(cfg, regress=rcfg), body, 0)
-        cached_transfer([r for r in base if rcfg["mirror"] or not r["mirror"]], rcfg, seed_of(cfg, 0), folder)
-    soft0, _ = api.load(seed_dir(run, 0) / "soft_ae.msgpack")
-    return recode(cached_transfer(None, rcfg, seed_of(cfg, 0), folder), soft0, soft_params)
+    folder, seed = transfer_folder(run, rcfg), seed_of(cfg, 0)
+    # Records (rcfg's mirror setting) only when the subject regressors have to be trained.
+    todo = redo or not transfer_cache(rcfg, seed, folder).exists()
+    new = cached_transfer(training_records(run, dict(cfg, regress=rcfg), body, 0) if todo else None, rcfg, seed,
+                          folder, resume=not redo)
+    return new if k == 0 else recode(new, api.load(seed_dir(run, 0) / "soft_ae.msgpack")[0], soft_params)
 
 
 def variant_job(job: dict) -> float:
@@ -275,14 +259,9 @@ def variant_job(job: dict) -> float:
 
 def transfer_job(job: dict) -> float:
     """Seed 0's transferred sequences of one set of regress settings (job: run, cfg, overrides, force)."""
-    cfg, run = job["cfg"], Path(job["run"])
-    rcfg = dict(cfg["regress"], **job["overrides"])
+    cfg = job["cfg"]
     with Timer() as t:
-        body = load_body(cfg)
-        records = [r for r in training_records(run, dict(cfg, regress=rcfg), body, 0) if rcfg["mirror"] or not r["mirror"]]
-        from jsoft import api
-
-        shared_transfer(run, cfg, body, rcfg, 0, records, api.load(run / "soft_ae.msgpack")[0], redo=job["force"])
+        shared_transfer(Path(job["run"]), cfg, load_body(cfg), dict(cfg["regress"], **job["overrides"]), 0, redo=job["force"])
     return t.s
 
 

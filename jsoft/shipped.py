@@ -95,10 +95,11 @@ def storage_error_mm(params, stored, body, clip: str = "09_10", frames: int = 30
     theta, trans = motion.resample(theta, trans, fps, api.MODEL_FPS)
     theta, trans = jnp.asarray(theta[:frames]), jnp.asarray(trans[:frames])
     worst, top = 0.0, 0.0
+    run = jax.jit(lambda p, beta: api.apply(p, api.descriptor(p, theta, trans, api.MODEL_FPS), beta))
+    back = jax.tree_util.tree_map(jnp.asarray, unpack(stored))
     for b1 in (0.0, -2.0):
         beta = jnp.zeros(api.num_betas(params)).at[1].set(b1)
-        run = jax.jit(lambda p: api.apply(p, api.descriptor(p, theta, trans, api.MODEL_FPS), beta))
-        a, b = np.asarray(run(params)), np.asarray(run(jax.tree_util.tree_map(jnp.asarray, unpack(stored))))
+        a, b = np.asarray(run(params, beta)), np.asarray(run(back, beta))
         worst = max(worst, float(np.abs(a - b).max()) * 1000.0)
         top = max(top, float(np.linalg.norm(a, axis=-1).max()) * 1000.0)
     return worst, top

@@ -19,12 +19,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from jsoft.data import names as seqnames
-from jsoft.data.sequences import with_gamma, windows
+from jsoft.data.sequences import load_records, save_records, with_gamma, windows
 
 # What the transferred sequences depend on besides the records (and the seed): a cache is valid for these.
 TRANSFER_SETTINGS = ("hidden", "window", "warmup", "stride", "learning_rate", "clip_norm", "betas",
                      "subject_epochs", "subject_batch_size", "transfer_per_subject")
-_CACHED = ("gamma_bar", "gamma_raw", "beta", "z", "mask")
 
 
 def _windows(records, settings: dict) -> dict:
@@ -166,22 +165,11 @@ def recode(new: list[dict], from_params: dict, to_params: dict) -> list[dict]:
 def cached_transfer(records, settings: dict, seed: int, folder: Path, resume: bool = True) -> list[dict]:
     """`transfer`, stored in folder/transferred-<settings hash>.npz so every variant of a run that trains its
     subject regressors the same way reuses the same sequences (and variants that differ keep theirs)."""
-    from jsoft.files import read_npz, save_npz
-
-    key = _cache_key(settings, seed)
-    path = transfer_cache(settings, seed, folder)
-    if resume and path.exists():
-        d = read_npz(path, "transferred sequences written by motion transfer")
-        meta = json.loads(str(d["meta"]))
-        if isinstance(meta, dict) and meta.get("settings") == key:
-            return [{"name": m["name"], "subject": m["subject"], "motion": m["motion"],
-                     **{k: d[f"{i}_{k}"] for k in _CACHED}} for i, m in enumerate(meta["sequences"])]
-    new = transfer(records, settings, seed, folder, resume=False)
-    arrays = {f"{i}_{k}": r[k] for i, r in enumerate(new) for k in _CACHED}
-    arrays["meta"] = np.asarray(json.dumps({"settings": key, "sequences": [
-        {k: r[k] for k in ("name", "subject", "motion")} for r in new]}))
-    folder.mkdir(parents=True, exist_ok=True)
-    save_npz(path, arrays)
+    key, path = _cache_key(settings, seed), transfer_cache(settings, seed, folder)
+    new = load_records(path, key) if resume else None
+    if new is None:
+        new = transfer(records, settings, seed, folder, resume=False)
+        save_records(path, new, key)
     return new
 
 

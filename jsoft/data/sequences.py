@@ -9,11 +9,41 @@ codes z = E_soft(offsets) and a frame mask that drops the frames the fit flagged
 """
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jsoft.data import names as seqnames
+
+RECORD_ARRAYS = ("gamma_bar", "gamma_raw", "beta", "z", "mask")  # a record's arrays; its other fields are plain
+
+
+def save_records(path, records: list[dict], key) -> None:
+    """Records (their RECORD_ARRAYS and plain fields) as one .npz, atomically, with `key` (JSON: what they
+    were computed from) for `load_records` to check."""
+    from jsoft.files import save_npz
+
+    arrays = {f"{i}_{a}": r[a] for i, r in enumerate(records) for a in RECORD_ARRAYS}
+    info = [{f: v for f, v in r.items() if f not in RECORD_ARRAYS and not isinstance(v, np.ndarray)} for r in records]
+    arrays["meta"] = np.asarray(json.dumps({"key": key, "records": info}))
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    save_npz(path, arrays, compressed=False)
+
+
+def load_records(path, key) -> list[dict] | None:
+    """The records `save_records` wrote to path under the same key; None when there are none."""
+    from jsoft.files import read_npz
+
+    if not Path(path).exists():
+        return None
+    d = read_npz(path, "sequence records written by jsoft.data.sequences.save_records")
+    meta = json.loads(str(d["meta"]))
+    if not isinstance(meta, dict) or meta.get("key") != key:
+        return None
+    return [{**info, **{a: d[f"{i}_{a}"] for a in RECORD_ARRAYS}} for i, info in enumerate(meta["records"])]
 
 
 def mirror_offsets(offsets, mirror_vertices):
