@@ -5,7 +5,7 @@ A model under test is a function (theta (T, K, 3), trans (T, 3), beta (B,)) -> o
     models = {"zero": [zero_model(body)], "ours": [regressor_model(p) for p in params_per_seed]}
     scores = score(run, body, models, test_names, "fitted")        # per model, seed and sequence
     table = summarise(scores, names.test_groups(splits))           # means, 95 % intervals, wins
-    curves = speed_curves(run, body, {"ours": fn}, test_names, beta1=[-2, 0], frames=300)   # Figure 7
+    curves = speed_curves(run, body, {"ours": [fn]}, test_names, beta1=[-2, 0], frames=300)   # Figure 7
 
 Truth and fits are read from a run folder (`jsoft.data.store`); the protocols are `PROTOCOLS`.
 """
@@ -175,15 +175,18 @@ def selection_score(run, body, model, names) -> float | None:
     return weighted_mean(s["values"]["model"]["mean_mm"], s["frames"])
 
 
-def speed_curves(run, body, models: dict, names, beta1, frames: int, batch: int = 8) -> dict:
+def speed_curves(run, body, models: dict, names, beta1, frames: int, batch: int = 8, seed: int = 0) -> dict:
     """Mean vertex speed (mm/s) of the offsets vs beta[1] (other betas 0), per model and for the simulator.
 
-    The simulator's own truth comes from simulating each test motion on each shape: all (shape, motion)
-    pairs run as one batched, once-compiled simulation.
+    models {name: [predict per seed]}. The simulator's own truth comes from simulating each test motion on
+    each shape: all (shape, motion) pairs run as one batched, once-compiled simulation. Returns {"beta1",
+    name: [mean per beta1], "ci95": {name: [[lo, hi] per beta1]}}: means over seeds and sequences, 95 %
+    bootstrap intervals over both (`jsoft.stats`; the truth's over sequences).
     """
     from jsoft.data.store import read_truth
     from jsoft.metrics import offset_speed_mm_s
     from jsoft.sim import Job, SimConfig, Simulator
+    from jsoft.stats import bootstrap_ci
 
     motions = {}
     for name in names:
@@ -204,12 +207,16 @@ def speed_curves(run, body, models: dict, names, beta1, frames: int, batch: int 
         else:
             parts = sorted(chunks.pop(ev.job), key=lambda c: c.start)
             truth[ev.job] = offset_speed_mm_s(np.concatenate([c.offsets for c in parts]), FPS)
-    out = {"beta1": list(beta1), "truth": [], **{m: [] for m in models}}
+    out = {"beta1": list(beta1), "truth": [], **{m: [] for m in models}, "ci95": {m: [] for m in ["truth", *models]}}
     for i in range(len(beta1)):
         idx = [j for j, k in enumerate(keys) if k[0] == i]
-        out["truth"].append(float(np.mean([truth[j] for j in idx])))
-        for m, fn in models.items():
-            out[m].append(float(np.mean([offset_speed_mm_s(fn(*motions[keys[j][1]], keys[j][2]), FPS) for j in idx])))
+        cells = {"truth": [[truth[j] for j in idx]]}  # (seeds, sequences)
+        for m, fns in models.items():
+            cells[m] = [[offset_speed_mm_s(fn(*motions[keys[j][1]], keys[j][2]), FPS) for j in idx] for fn in fns]
+        for m, v in cells.items():
+            mean, ci = bootstrap_ci(v, seed=seed)
+            out[m].append(mean)
+            out["ci95"][m].append(list(ci))
     return out
 
 

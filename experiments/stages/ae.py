@@ -59,7 +59,8 @@ def split_test(splits: dict) -> dict:
 
 
 def load_offsets(run: Path, names, stride: int = 1):
-    """Fitted offsets of sequences, stacked: (N, V, 3) float32 metres, subject index (N,), betas per subject."""
+    """Fitted offsets of sequences, stacked: (N, V, 3) float32 metres, subject index (N,), betas per subject,
+    frames per sequence."""
     from jsoft.data.names import subject_of
     from jsoft.data.store import read_fit
 
@@ -74,7 +75,7 @@ def load_offsets(run: Path, names, stride: int = 1):
             betas.append(np.asarray(fit["beta"], np.float32))
         deltas.append(off)
         subj.append(np.full(len(off), index[s], np.int32))
-    return np.concatenate(deltas), np.concatenate(subj), np.stack(betas)
+    return np.concatenate(deltas), np.concatenate(subj), np.stack(betas), np.array([len(d) for d in deltas])
 
 
 def rest_of(body, betas):
@@ -83,18 +84,48 @@ def rest_of(body, betas):
     return np.asarray(shaped(body, jnp.asarray(betas)))
 
 
-def errors(reconstruct, deltas, rests, subj, faces, chunk: int = 512) -> dict:
-    """Mean per-vertex error (mm) and mean normal error |1 - n.n'| of a reconstruction function."""
+def errors(reconstruct, deltas, rests, subj, faces, lengths=None, chunk: int = 512) -> dict:
+    """Mean per-vertex error (mm) and mean normal error |1 - n.n'| of a reconstruction function; with the
+    frames per sequence `lengths`, also "per_sequence_mm" (N,), each sequence's mean."""
     from jsoft.models.soft_ae import normal_error
 
-    fn = jax.jit(lambda d, r: (jnp.sum(jnp.mean(jnp.linalg.norm(reconstruct(d) - d, axis=-1), -1)),
-                               normal_error(r, d, reconstruct(d), faces) * d.shape[0]))
-    tot = np.zeros(2)
+    fn = jax.jit(jax.vmap(lambda d, r: (jnp.mean(jnp.linalg.norm(reconstruct(d[None])[0] - d, axis=-1)),
+                                        normal_error(r, d, reconstruct(d[None])[0], faces))))
+    mm, normal = [], []
     for i in range(0, len(deltas), chunk):
-        d = jnp.asarray(deltas[i:i + chunk])
-        tot += np.asarray(fn(d, jnp.asarray(rests[subj[i:i + chunk]])))
-    tot /= max(len(deltas), 1)
-    return {"mm": float(1000.0 * tot[0]), "normal": float(tot[1])}
+        e = fn(jnp.asarray(deltas[i:i + chunk]), jnp.asarray(rests[subj[i:i + chunk]]))
+        mm.append(np.asarray(e[0], np.float64))
+        normal.append(np.asarray(e[1], np.float64))
+    mm, normal = np.concatenate(mm) * 1000.0, np.concatenate(normal)
+    out = {"mm": float(mm.mean()), "normal": float(normal.mean())}
+    if lengths is not None:
+        out["per_sequence_mm"] = [float(x.mean()) for x in np.split(mm, np.cumsum(lengths)[:-1])]
+    return out
+
+
+def table_of(values: dict, frames: dict, sizes, seed: int) -> tuple[list[dict], list[dict]]:
+    """Table 1 with intervals, and AE - PCA paired differences, from per-sequence errors.
+
+    values {"pca_<dim>" | "ae_<dim>": {group: [[mm per sequence] per seed]}}, frames {group: [frames per
+    sequence]} -> (rows {"method", "dim", "seeds", "<group>_mm", "<group>_ci95"}, comparisons {"dim", "group",
+    "difference", "ci95", "win"}): means and 95 % bootstrap intervals over test sequences and seeds
+    (`jsoft.stats`); AE beats PCA only where the paired interval lies below zero.
+    """
+    from jsoft.stats import bootstrap_ci, paired
+
+    rows, comparisons = [], []
+    for dim in sizes:
+        for method in ("pca", "ae"):
+            v = values[f"{method}_{dim}"]
+            row = {"method": method, "dim": dim, "seeds": len(next(iter(v.values())))}
+            for g, per_seed in v.items():
+                mean, ci = bootstrap_ci(per_seed, frames[g], seed=seed)
+                row[f"{g}_mm"], row[f"{g}_ci95"] = mean, list(ci)
+            rows.append(row)
+        for g in frames:
+            diff, ci = bootstrap_ci(paired(values[f"ae_{dim}"][g], values[f"pca_{dim}"][g]), frames[g], seed=seed)
+            comparisons.append({"dim": dim, "group": g, "difference": diff, "ci95": list(ci), "win": ci[1] < 0})
+    return rows, comparisons
 
 
 def train_ae(deltas, subj, rests, faces, a: dict, latent: int, seed: int, ckpt: Path | None, resume: bool, pca,
@@ -141,7 +172,10 @@ def figure(table, path) -> None:
     for ax, split in zip(axes, ("new_motion", "new_body")):
         for method, style in (("pca", "o--"), ("ae", "s-")):
             rows = sorted((r for r in table if r["method"] == method), key=lambda r: r["dim"])
-            ax.plot([r["dim"] for r in rows], [r[f"{split}_mm"] for r in rows], style, label=method.upper())
+            mean = np.array([r[f"{split}_mm"] for r in rows])
+            ci = np.array([r.get(f"{split}_ci95", [m, m]) for r, m in zip(rows, mean)]).reshape(-1, 2)
+            ax.errorbar([r["dim"] for r in rows], mean, yerr=np.abs(ci - mean[:, None]).T, fmt=style, capsize=3,
+                        label=method.upper())
         ax.set_title({"new_motion": "held-out motions", "new_body": "held-out bodies"}[split])
         ax.set_xlabel("subspace size")
         ax.grid(alpha=0.3)
@@ -171,27 +205,27 @@ def run(args: argparse.Namespace) -> int:
     faces = np.asarray(body.faces)
     splits = read_splits(run_dir)
     with Timer() as t_load:
-        deltas, subj, betas = load_offsets(run_dir, splits["sequences"]["train"], a["frame_stride"])
+        deltas, subj, betas, _ = load_offsets(run_dir, splits["sequences"]["train"], a["frame_stride"])
         rests = rest_of(body, betas)
         # What the size comparison scores on; the extra seeds alone need neither.
-        tests, curves_data = ({}, None) if done else _held_out(run_dir, body, splits, deltas, subj, rests)
+        tests, curves_data = _held_out(run_dir, body, splits, deltas, subj, rests, curves=not done)
     if not done:
         _compare(args, cfg, run_dir, body, faces, deltas, subj, rests, tests, curves_data, t_load.s)
-    _extra_seeds(args, cfg, run_dir, faces, deltas, subj, rests)
+    _extra_seeds(args, cfg, run_dir, faces, deltas, subj, rests, tests)
     return 0
 
 
-def _held_out(run_dir, body, splits, deltas, subj, rests):
-    """(tests {group: (frames, subject index, rests)} of `split_test`, the convergence curves' data: ~1000
-    frames each of train and validation, None without validation sequences)."""
+def _held_out(run_dir, body, splits, deltas, subj, rests, curves: bool = True):
+    """(tests {group: (frames, subject index, rests, frames per sequence)} of `split_test`, the convergence
+    curves' data: ~1000 frames each of train and validation, None without validation sequences or curves)."""
     tests = {}
     for split, names in split_test(splits).items():
         if names:
-            d, s, b = load_offsets(run_dir, names, 1)
-            tests[split] = (d, s, rest_of(body, b))
+            d, s, b, n = load_offsets(run_dir, names, 1)
+            tests[split] = (d, s, rest_of(body, b), n)
     curves_data = None
-    if splits["sequences"]["validation"]:
-        d, s, b = load_offsets(run_dir, splits["sequences"]["validation"], 1)
+    if curves and splits["sequences"]["validation"]:
+        d, s, b, _ = load_offsets(run_dir, splits["sequences"]["validation"], 1)
         pick = lambda n: slice(None, None, max(n // 1000, 1))  # noqa: E731
         curves_data = {"train": (deltas[pick(len(deltas))], subj[pick(len(deltas))], rests),
                        "validation": (d[pick(len(d))], s[pick(len(d))], rest_of(body, b))}
@@ -205,10 +239,12 @@ def _pca(cfg, deltas, width):
                        key=jax.random.key(cfg["seed"]))
 
 
-def _extra_seeds(args, cfg, run_dir, faces, deltas, subj, rests) -> None:
-    """Seeds 1..N-1 of the pipeline's autoencoder (`experiments.common.seed_dir`); metrics.json's ae.seeds."""
+def _extra_seeds(args, cfg, run_dir, faces, deltas, subj, rests, tests) -> None:
+    """Seeds 1..N-1 of the pipeline's autoencoder (`experiments.common.seed_dir`), scored on the test groups
+    into Table 1's row of that size; metrics.json's ae.seeds."""
     from experiments.common import read_metrics, seed_dir, seed_of, update_metrics
     from jsoft import api, distributed
+    from jsoft.models import soft_ae
 
     a = cfg["ae"]
     todo = [k for k in range(1, args.seeds) if args.force or not (seed_dir(run_dir, k) / "soft_ae.msgpack").exists()]
@@ -221,8 +257,19 @@ def _extra_seeds(args, cfg, run_dir, faces, deltas, subj, rests) -> None:
         if distributed.is_main():
             api.save(folder / "soft_ae.msgpack", params, {"format": "jsoft-soft-ae-1", "config": config._asdict()})
         print(f"ae: seed {k} of latent {a['latent']} -> {folder / 'soft_ae.msgpack'}")
-    if distributed.is_main() and "ae" in read_metrics(run_dir):
-        update_metrics(run_dir, "ae", dict(read_metrics(run_dir)["ae"], seeds=max(args.seeds, 1)))
+    if not (distributed.is_main() and "values" in read_metrics(run_dir).get("ae", {})):
+        return
+    m = read_metrics(run_dir)["ae"]
+    key = f"ae_{a['latent']}"
+    per_seed = {g: v[:1] for g, v in m["values"][key].items()}
+    for k in range(1, args.seeds):
+        params, _ = api.load(seed_dir(run_dir, k) / "soft_ae.msgpack")
+        for g, (d, s, r, n) in tests.items():
+            per_seed[g].append(errors(lambda x, p=params: soft_ae.reconstruct(p, x), d, r, s, faces, n)["per_sequence_mm"])
+    values = dict(m["values"], **{key: per_seed})
+    table, comparisons = table_of(values, m["frames"], sorted({r["dim"] for r in m["table"]}), cfg["seed"])
+    update_metrics(run_dir, "ae", dict(m, seeds=max(args.seeds, 1), values=values, table=table,
+                                       comparisons=comparisons, ae_beats_pca_everywhere=all(c["win"] for c in comparisons)))
 
 
 def _compare(args, cfg, run_dir, body, faces, deltas, subj, rests, tests, curves_data, load_s) -> None:
@@ -238,14 +285,12 @@ def _compare(args, cfg, run_dir, body, faces, deltas, subj, rests, tests, curves
     print(f"ae: {len(deltas)} training frames, test: " + ", ".join(f"{k} {len(v[0])}" for k, v in tests.items()))
     with Timer() as t_pca:
         pca_full = _pca(cfg, deltas, a["pca_dim_factor"] * max(sizes))
-    table, timings, kept, curves = [], {}, None, {}
+    values, timings, kept, curves = {}, {}, None, {}
     for latent in sizes:
         pca_l = pca_lib.truncate(pca_full, latent)
         rec_pca = lambda d, p=pca_l: pca_lib.reconstruct(p, d.reshape(d.shape[0], -1)).reshape(d.shape)  # noqa: E731
-        row_pca = {"method": "pca", "dim": latent}
-        for split, (d, s, r) in tests.items():
-            e = errors(rec_pca, d, r, s, faces)
-            row_pca[f"{split}_mm"], row_pca[f"{split}_normal"] = e["mm"], e["normal"]
+        values[f"pca_{latent}"] = {g: [errors(rec_pca, d, r, s, faces, n)["per_sequence_mm"]]
+                                   for g, (d, s, r, n) in tests.items()}
         with Timer() as t_train:
             params, config, history = train_ae(deltas, subj, rests, faces, a, latent, cfg["seed"],
                                                run_dir / "logs" / f"ae_{latent}_ckpt", not args.force, pca_full,
@@ -254,15 +299,13 @@ def _compare(args, cfg, run_dir, body, faces, deltas, subj, rests, tests, curves
             vd, vs, vr = curves_data["validation"]
             curves[f"AE {latent}"] = curve_of(history, errors(rec_pca, vd, vr, vs, faces)["mm"])
         rec_ae = lambda d, p=params: soft_ae.reconstruct(p, d)  # noqa: E731
-        row_ae = {"method": "ae", "dim": latent}
-        for split, (d, s, r) in tests.items():
-            e = errors(rec_ae, d, r, s, faces)
-            row_ae[f"{split}_mm"], row_ae[f"{split}_normal"] = e["mm"], e["normal"]
+        values[f"ae_{latent}"] = {g: [errors(rec_ae, d, r, s, faces, n)["per_sequence_mm"]]
+                                  for g, (d, s, r, n) in tests.items()}
         timings[str(latent)] = {"train_s": t_train.s, "steps_per_s": history.get("steps_per_s"),
                                 "final_loss": float(history["loss"][-1]) if history["loss"] else None}
-        table += [row_pca, row_ae]
-        print(f"ae: latent {latent}: PCA " + ", ".join(f"{k} {row_pca[k]:.2f}" for k in row_pca if k.endswith("_mm"))
-              + " | AE " + ", ".join(f"{k} {row_ae[k]:.2f}" for k in row_ae if k.endswith("_mm")) + f" ({t_train.s:.0f} s)")
+        print(f"ae: latent {latent}: PCA " + ", ".join(f"{g} {np.mean(v[0]):.2f}" for g, v in values[f"pca_{latent}"].items())
+              + " | AE " + ", ".join(f"{g} {np.mean(v[0]):.2f}" for g, v in values[f"ae_{latent}"].items())
+              + f" (sequence means; {t_train.s:.0f} s)")
         if distributed.is_main():
             api.save(run_dir / f"soft_ae_{latent}.msgpack", params, {"format": "jsoft-soft-ae-1", "config": config._asdict()})
         if latent == a["latent"]:
@@ -272,10 +315,11 @@ def _compare(args, cfg, run_dir, body, faces, deltas, subj, rests, tests, curves
         return
     api.save(run_dir / "soft_ae.msgpack", params, {"format": "jsoft-soft-ae-1", "config": config._asdict()})
     (run_dir / "figures").mkdir(exist_ok=True)
+    frames = {g: [int(x) for x in t[3]] for g, t in tests.items()}
+    table, comparisons = table_of(values, frames, sizes, cfg["seed"])
     if tests:
         figure(table, run_dir / "figures" / "ae_vs_pca.png")
-    beats = all(
-        r_ae[k] < r_pca[k] for r_pca, r_ae in zip(table[::2], table[1::2]) for k in r_pca if k.endswith("_mm"))
-    update_metrics(run_dir, "ae", {"table": table, "latent": a["latent"], "ae_beats_pca_everywhere": beats,
+    update_metrics(run_dir, "ae", {"table": table, "values": values, "frames": frames, "comparisons": comparisons,
+                                   "latent": a["latent"], "ae_beats_pca_everywhere": all(c["win"] for c in comparisons),
                                    "train_frames": int(len(deltas)), "timings": timings, "curves": curves,
                                    "load_s": load_s, "pca_s": t_pca.s, "seeds": 1})

@@ -16,7 +16,7 @@ DEFAULTS = {
         "paper_epochs": 100,  # the paper's regressor as published trains 100 epochs (batch 10)
         "dyna_latent": 50,
         "beta1": [-2.5, -2.0, -1.5, -1.0, -0.5, 0.0, 0.5],
-        "speed_sequences": 2,  # test sequences for the speed-vs-beta[1] curve
+        "speed_sequences": 4,  # test sequences for the speed-vs-beta[1] curve
         "speed_frames": 300,  # frames of each (the simulator adds its own burn-in)
         "render_clips": ["01_01", "09_10"],  # new motion + new subject renders (Figure 8)
         "render_frames": 4,
@@ -98,6 +98,9 @@ def plot_speed(curves: dict, path: Path) -> None:
     for key, (c, ls, label) in styles.items():
         if key in curves:
             ax.plot(curves["beta1"], curves[key], color=c, linestyle=ls, marker="o", ms=3, label=label)
+            if key in ("truth", "ours") and key in curves.get("ci95", {}):  # the two the claim compares
+                lo, hi = np.asarray(curves["ci95"][key]).T
+                ax.fill_between(curves["beta1"], lo, hi, color=c, alpha=0.15, lw=0)
     ax.set_xlabel("beta[1] (negative = heavier)")
     ax.set_ylabel("mean vertex speed of offsets (mm/s)")
     ax.grid(alpha=0.3)
@@ -200,6 +203,32 @@ def _ci(c: dict) -> str:
     return f"{c['mean']:.2f} [{c['ci95'][0]:.2f}, {c['ci95'][1]:.2f}]"
 
 
+def _speed_rows(curves: dict) -> list[dict]:
+    models = [k for k in curves if k not in ("beta1", "ci95")]
+    ci = curves.get("ci95", {})
+    return [{"beta1": f"{b:+.1f}", **{m: (f"{curves[m][i]:.1f} [{ci[m][i][0]:.1f}, {ci[m][i][1]:.1f}]" if m in ci
+                                       else f"{curves[m][i]:.1f}") for m in models}}
+            for i, b in enumerate(curves["beta1"])]
+
+
+def ae_section(ae: dict) -> list[str]:
+    """Table 1: reconstruction error of held-out offsets per subspace size, with intervals, and the paired AE - PCA
+    differences."""
+    groups = [k[:-3] for k in ae["table"][0] if k.endswith("_mm")]
+    rows = [{"method": r["method"], "dim": r["dim"], "seeds": r.get("seeds", 1),
+             **{g: _ci({"mean": r[f"{g}_mm"], "ci95": r[f"{g}_ci95"]}) if f"{g}_ci95" in r else r[f"{g}_mm"] for g in groups}}
+            for r in ae["table"]]
+    lines = ["## Soft-tissue subspace: autoencoder vs PCA (Table 1)", "",
+             "Mean vertex error (mm) of the fitted offsets of the test sequences, reconstructed through each subspace, "
+             "mean [95 % bootstrap interval over test sequences and seeds]; PCA is deterministic (one seed).", "",
+             _table(rows, ["method", "dim", "seeds"] + groups), ""]
+    if ae.get("comparisons"):
+        lines += ["AE - PCA, paired over the same sequences (mm; a win where the interval lies below zero): "
+                  + "; ".join(f"{c['dim']} `{c['group']}` {c['difference']:+.3f} [{c['ci95'][0]:+.3f}, {c['ci95'][1]:+.3f}]"
+                              + (" win" if c["win"] else "") for c in ae["comparisons"]) + ".", ""]
+    return lines + ["![AE vs PCA](figures/ae_vs_pca.png)", ""]
+
+
 GROUPS = ("new_motion", "new_body", "new_both", "all")
 MEASURES = {"soft_mm": "soft mm", "soft_p95_mm": "soft p95 mm", "relative": "relative", "speed_error_mm_s": "speed err mm/s",
             "power_0-2hz": "power 0-2 Hz", "power_2-6hz": "power 2-6 Hz", "power_6-15hz": "power 6-15 Hz"}
@@ -286,15 +315,13 @@ def write_report(run: Path, metrics: dict, renders: dict, claims: list[str]) -> 
                           + (f" (floor line {c['floor_mm']:.2f} mm)" if c.get("floor_mm") is not None else "")]
         lines += [""]
     if "ae" in metrics:
-        lines += ["## Soft-tissue subspace: autoencoder vs PCA (Table 1)", "",
-                  _table(metrics["ae"]["table"], ["method", "dim"] + [k for k in metrics["ae"]["table"][0] if k.endswith("_mm")]),
-                  "", "![AE vs PCA](figures/ae_vs_pca.png)", ""]
+        lines += ae_section(metrics["ae"])
     lines += ["## Generalisation to new shapes (Figure 7)", "",
               "Mean vertex speed of the offsets (mm/s) as beta[1] goes from heavy to thin, averaged over "
-              f"{len(ev['speed_sequences'])} test sequences ({', '.join(ev['speed_sequences'])}), seed 0.", "",
-              _table([{"beta1": b, **{k: ev["speed_vs_beta1"][k][i] for k in ev["speed_vs_beta1"] if k != "beta1"}}
-                      for i, b in enumerate(ev["speed_vs_beta1"]["beta1"])],
-                     ["beta1"] + [k for k in ev["speed_vs_beta1"] if k != "beta1"], "{:.1f}"), "",
+              f"{len(ev['speed_sequences'])} test sequences ({', '.join(ev['speed_sequences'])}) and every seed, "
+              "mean [95 % bootstrap interval over sequences and seeds].", "",
+              _table(_speed_rows(ev["speed_vs_beta1"]), ["beta1"] + [k for k in ev["speed_vs_beta1"] if k not in ("beta1", "ci95")]),
+              "",
               "![speed vs beta1](figures/speed_vs_beta1.png)", ""]
     if "pose" in metrics:
         lines += ["## Deshaped pose space (Figure 5)", "",
@@ -343,11 +370,13 @@ def claims_of(summary: dict, curves: dict) -> list[str]:
                 out.append(f"fitted protocol, {g}, {k}: ours {_ci(a)} vs {other} {_ci(b)}: {verdict}.")
     for m in ("ours", "dyna_phi", "truth"):
         if m in curves:
-            c = np.asarray(curves[m])
+            c, ci = np.asarray(curves[m]), curves.get("ci95", {}).get(m)
+            at = (lambda i: f"{c[i]:.1f} [{ci[i][0]:.1f}, {ci[i][1]:.1f}]") if ci else (lambda i: f"{c[i]:.1f}")  # noqa: E731
+            apart = f"; the end points' intervals {'do not overlap' if ci[0][0] > ci[-1][1] or ci[-1][0] > ci[0][1] else 'overlap'}" if ci else ""
             mono = bool(np.all(np.diff(c) <= 1e-6))
-            out.append(f"speed vs beta[1], {m}: {c[0]:.1f} mm/s at beta1 = {curves['beta1'][0]} to {c[-1]:.1f} mm/s at "
-                       f"{curves['beta1'][-1]} (range ratio {c.max() / max(c.min(), 1e-9):.2f}), "
-                       f"{'monotone' if mono else 'not monotone'} (seed 0, no interval).")
+            out.append(f"speed vs beta[1], {m}: {at(0)} mm/s at beta1 = {curves['beta1'][0]} to {at(-1)} mm/s at "
+                       f"{curves['beta1'][-1]} (range ratio {c.max() / max(c.min(), 1e-9):.2f}), means "
+                       f"{'monotone' if mono else 'not monotone'}{apart}.")
     return out
 
 
@@ -415,8 +444,8 @@ def run(args: argparse.Namespace) -> int:
     speed_names = (groups["new_body"] + groups["new_both"] + groups["new_motion"])[: e["speed_sequences"]]
     print(f"eval: speed vs beta[1] ({len(e['beta1'])} shapes x {len(speed_names)} sequences simulated)", flush=True)
     with Timer() as t:
-        curves = speed_curves(run_dir, body, {k: v[0] for k, v in models.items() if k != "zero"}, speed_names,
-                              e["beta1"], e["speed_frames"])
+        curves = speed_curves(run_dir, body, {k: v for k, v in models.items() if k != "zero"}, speed_names,
+                              e["beta1"], e["speed_frames"], seed=cfg["seed"])
     timings["speed_s"] = t.s
     full, _ = api.load(run_dir / "model.msgpack")
     print("eval: runtime profile", flush=True)
