@@ -80,7 +80,24 @@ def test_ae_seeds_and_scores_with_intervals(trained):
     run, config = trained
     assert main(["ae", "--config", str(config), "--out", str(run), "--seeds", "2"]) == 0
     assert (seed_dir(run, 1) / "soft_ae.msgpack").exists()
-    assert json.loads((run / "metrics.json").read_text())["ae"]["seeds"] == 2
+    ae = json.loads((run / "metrics.json").read_text())["ae"]
+    assert ae["seeds"] == 2
+    # Table 1's row of the pipeline's size now spans both seeds: seed 1's per-sequence errors, recomputed
+    # here from its saved model, are the ones the row was built from
+    from experiments.stages.ae import errors, load_offsets, rest_of, split_test
+    from jsoft.models import soft_ae
+
+    row = next(r for r in ae["table"] if r["method"] == "ae" and r["dim"] == 4)
+    assert row["seeds"] == 2
+    p1, _ = api.load(seed_dir(run, 1) / "soft_ae.msgpack")
+    for group, names in split_test(read_splits(run)).items():
+        if not names:
+            continue
+        d, s, b, n = load_offsets(run, names)
+        e = errors(lambda x: soft_ae.reconstruct(p1, x), d, rest_of(load_body({"body": "default"}), b), s,
+                   np.asarray(load_body({"body": "default"}).faces), n)
+        np.testing.assert_allclose(ae["values"]["ae_4"][group][1], e["per_sequence_mm"], rtol=1e-5)
+        assert row[f"{group}_ci95"][0] <= row[f"{group}_mm"] <= row[f"{group}_ci95"][1]
     body = load_body({"body": "default"})
     params, _ = api.load(run / "model.msgpack")
     models = {"zero": [zero_model(body)], "ours": [regressor_model(params)] * 2}
@@ -137,3 +154,25 @@ def test_model_reloads_in_a_fresh_process_with_the_same_offsets(trained):
     np.testing.assert_allclose(np.asarray(jsoft.apply(fast, gamma, jnp.asarray(fit["beta"]))), here, atol=1e-5 * scale)
     _, off = jsoft.step(fast, jsoft.init_state(fast), gamma[0], jnp.asarray(fit["beta"]))
     np.testing.assert_allclose(np.asarray(off), here[0], atol=1e-5 * scale)
+
+
+def test_table_of_intervals_and_paired_wins():
+    from experiments.stages.ae import table_of
+
+    frames = {"new_motion": [100, 300, 200]}
+    pca = [[1.0, 2.0, 3.0]]
+    values = {"pca_8": {"new_motion": pca},
+              "ae_8": {"new_motion": [[0.9, 1.9, 2.9], [0.95, 1.95, 2.85]]},  # lower on every sequence and seed
+              "pca_16": {"new_motion": pca},
+              "ae_16": {"new_motion": [[0.5, 2.5, 3.0]]}}  # lower on one, higher on another: no win
+    rows, comparisons = table_of(values, frames, [8, 16], seed=0)
+    by = {(r["method"], r["dim"]): r for r in rows}
+    # frame-weighted mean by hand: (1 x 100 + 2 x 300 + 3 x 200) / 600
+    assert by["pca", 8]["new_motion_mm"] == pytest.approx(1300 / 600)
+    assert by["ae", 8]["seeds"] == 2 and by["pca", 8]["seeds"] == 1
+    lo, hi = by["pca", 8]["new_motion_ci95"]
+    assert 1.0 <= lo <= 1300 / 600 <= hi <= 3.0
+    win = {c["dim"]: c for c in comparisons}
+    assert win[8]["win"] and win[8]["ci95"][1] < 0
+    assert win[8]["difference"] == pytest.approx(((-0.1 * 600) + (-0.05 * 100 - 0.05 * 300 - 0.15 * 200)) / 1200)
+    assert not win[16]["win"]
