@@ -80,6 +80,32 @@ def test_toy_flesh_is_valid_and_bad_input_is_one_line():
     assert "\n" not in str(err.value)
 
 
+def test_rotations_are_the_polar_rotation_and_stay_proper():
+    """pd's unit-quaternion rotations against independent truths: scipy's rotations through matrix_quat and
+    back (180-degree turns included), the SVD polar factor U V^T of F (Newton start, and refinement from
+    identity alone), and a proper rotation for an inverted F."""
+    from scipy.spatial.transform import Rotation
+
+    rot = Rotation.random(64, random_state=1).as_matrix()
+    axes = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.6, 0.8, 0.0]])
+    rot[:4] = Rotation.from_rotvec(np.pi * axes).as_matrix()  # trace -1: w = 0, Shepperd's rule switches case
+    q = pd.matrix_quat(jnp.asarray(rot[..., None], jnp.float32))
+    np.testing.assert_allclose(np.asarray(pd.rotation_matrix(q))[..., 0], rot, atol=1e-5)
+    rng = np.random.default_rng(0)
+    f = np.eye(3) + 0.3 * rng.normal(size=(64, 3, 3))
+    f = f[np.linalg.det(f) > 0.1][:40]
+    u, _, vt = np.linalg.svd(f)
+    fj = jnp.asarray(f[..., None], jnp.float32)
+    np.testing.assert_allclose(np.asarray(pd.rotation_matrix(pd.start_rotation(fj)))[..., 0], u @ vt, atol=1e-4)
+    ident = jnp.zeros((len(f), 4, 1), jnp.float32).at[:, 0].set(1.0)
+    np.testing.assert_allclose(np.asarray(pd.rotation_matrix(pd.extract_rotation(fj, ident, 40)))[..., 0], u @ vt,
+                               atol=1e-3)
+    bad = jnp.asarray((f * np.array([1.0, 1.0, -1.0]))[..., None], jnp.float32)  # det < 0
+    r = np.asarray(pd.rotation_matrix(pd.start_rotation(bad)))[..., 0]
+    np.testing.assert_allclose(np.einsum("tji,tjk->tik", r, r), np.broadcast_to(np.eye(3), r.shape), atol=1e-5)
+    np.testing.assert_allclose(np.linalg.det(r), 1.0, atol=1e-5)
+
+
 def test_free_body_falls_at_g_undeformed():
     nodes, t, _ = block()
     sys, par = system(nodes, t, len(nodes))  # every node free: no skeleton holds it

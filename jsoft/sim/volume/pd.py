@@ -8,7 +8,7 @@ their new positions (docs/measurements/volume.md):
 by local / global alternation. Local: per tet the deformation gradient F = Ds Dm^-1 is projected onto
   - rotations (corotational / ARAP shear term, w = 2 mu V): the rotation of F's polar decomposition, by
     scaled Newton iterations X <- (g X + X^-T / g) / 2 at the start and then warm-started rotation
-    refinements (no SVD; they stay proper rotations when a tet inverts);
+    refinements on unit quaternions (no SVD, no trig; they stay proper rotations when a tet inverts);
   - unit volume (near-incompressibility, w = lambda V / gamma): F J^-gamma with J = det F (per tet: on a
     prism layer this locks, two tets per degree of freedom; `average` uses J averaged over the tet's
     nodes instead, F-bar, which is not a projection and blew up). gamma = 1/3 is the projection onto
@@ -177,10 +177,6 @@ def _array(m):
     return jnp.stack([jnp.stack(row, 1) for row in m], 1)
 
 
-def _mm(a, b):
-    return [[a[i][0] * b[0][j] + a[i][1] * b[1][j] + a[i][2] * b[2][j] for j in range(3)] for i in range(3)]
-
-
 def _det(m):
     return (m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
             + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0]))
@@ -198,46 +194,81 @@ def fence(tree, live):
     return jax.lax.cond(live, lambda t: t, lambda t: jax.tree.map(lambda a: a * 1.0, t), tree)
 
 
-def _refine(f, r, iterations: int, live=None):
-    """Component form of `extract_rotation` on nested lists (`fence`d per step when live is given)."""
+def quat_rows(p):
+    """Rows m[i][j] (lists of (T, N) arrays) of the rotation of unit quaternions p = [w, x, y, z]."""
+    w, x, y, z = p
+    return [[1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)],
+            [2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)],
+            [2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)]]
+
+
+def rotation_matrix(p):
+    """(T, 4, N) unit quaternions -> (T, 3, 3, N) rotations."""
+    return _array(quat_rows([p[:, i] for i in range(4)]))
+
+
+def matrix_quat(r):
+    """(T, 3, 3, N) proper rotations -> (T, 4, N) unit quaternions (w >= 0 not enforced). Shepperd's rule:
+    each case divides by its own diagonal root, used where that root is the largest (never a small divisor)."""
+    m = _rows(r)
+    tr = m[0][0] + m[1][1] + m[2][2]
+    cases = []
+    for k, root in enumerate([1.0 + tr, 1.0 + m[0][0] - m[1][1] - m[2][2], 1.0 - m[0][0] + m[1][1] - m[2][2],
+                              1.0 - m[0][0] - m[1][1] + m[2][2]]):
+        big = 0.5 * jnp.sqrt(jnp.maximum(root, 1e-12))  # the component that case k solves for
+        inv = 0.25 / big
+        sym = {(0, 1): m[2][1] - m[1][2], (0, 2): m[0][2] - m[2][0], (0, 3): m[1][0] - m[0][1],
+               (1, 2): m[0][1] + m[1][0], (1, 3): m[0][2] + m[2][0], (2, 3): m[1][2] + m[2][1]}  # 4 p_a p_b
+        cases.append([big if a == k else sym[(min(a, k), max(a, k))] * inv for a in range(4)])
+    diag = jnp.stack([tr, m[0][0], m[1][1], m[2][2]])
+    pick = jnp.argmax(diag, axis=0)
+    return jnp.stack([sum(jnp.where(pick == k, cases[k][a], 0.0) for k in range(4)) for a in range(4)], 1)
+
+
+def _qmul(a, b):
+    """Hamilton product a b of quaternion component lists (the rotation of a after the rotation of b)."""
+    return [a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3],
+            a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2],
+            a[0] * b[2] - a[1] * b[3] + a[2] * b[0] + a[3] * b[1],
+            a[0] * b[3] + a[1] * b[2] - a[2] * b[1] + a[3] * b[0]]
+
+
+def _refine(f, p, iterations: int, live=None):
+    """Component form of `extract_rotation`: F rows f[i][j], quaternion components p (`fence`d per step
+    when live is given)."""
     for _ in range(iterations):
+        r = quat_rows(p)
         # omega = sum over columns i of r_i x f_i, divided by |sum_i r_i . f_i|
         o = [sum(r[(c + 1) % 3][i] * f[(c + 2) % 3][i] - r[(c + 2) % 3][i] * f[(c + 1) % 3][i] for i in range(3))
              for c in range(3)]
         dot = jnp.abs(sum(r[c][i] * f[c][i] for c in range(3) for i in range(3)))
-        inv = 1.0 / (dot + 1e-9)
-        o = [oc * inv for oc in o]
-        w2 = o[0] * o[0] + o[1] * o[1] + o[2] * o[2]
-        small = w2 < 1e-18
-        w = jnp.sqrt(jnp.where(small, 1.0, w2))
-        k = [oc / w for oc in o]
-        sn = jnp.where(small, 0.0, jnp.sin(w))
-        cs = jnp.where(small, 0.0, 1.0 - jnp.cos(w))
-        k, sn, cs = fence((k, sn, cs), live)
-        # Rodrigues: I + sin K + (1 - cos) K^2, K^2 = k k^T - I
-        rot = [[(1.0 if i == j else 0.0) + cs * (k[i] * k[j] - (1.0 if i == j else 0.0)) for j in range(3)]
-               for i in range(3)]
-        rot[0][1], rot[1][0] = rot[0][1] - sn * k[2], rot[1][0] + sn * k[2]
-        rot[0][2], rot[2][0] = rot[0][2] + sn * k[1], rot[2][0] - sn * k[1]
-        rot[1][2], rot[2][1] = rot[1][2] - sn * k[0], rot[2][1] + sn * k[0]
-        r = _mm(rot, r)
-    return r
+        inv = 0.5 / (dot + 1e-9)
+        half = fence([oc * inv for oc in o], live)  # omega / 2
+        # Turn by (1, omega / 2), normalised: the angle 2 atan(|omega| / 2) about omega (|omega| to third
+        # order, below pi for any omega: no trig, and a huge omega of a nearly flat tet cannot overshoot).
+        p = _qmul([1.0] + half, p)
+        norm = jax.lax.rsqrt(p[0] * p[0] + p[1] * p[1] + p[2] * p[2] + p[3] * p[3])
+        p = fence([pc * norm for pc in p], live)
+    return p
 
 
-def extract_rotation(f, r, iterations: int = 2):
-    """Refine a rotation guess r towards the rotation of F (Mueller et al. 2016), (T, 3, 3, N).
+def extract_rotation(f, p, iterations: int = 2):
+    """Refine rotation guesses p (T, 4, N), unit quaternions, towards the rotation of F (T, 3, 3, N)
+    (Mueller et al. 2016).
 
-    Each step turns r about omega = sum_i r_i x f_i / |sum_i r_i . f_i| (columns): r stays a proper
-    rotation for any F, inverted ones included (where the Newton polar decomposition would converge to a
-    reflection), and a warm start from the previous step's rotation needs one or two steps."""
-    return _array(_refine(_rows(f), _rows(r), iterations))
+    Each step turns p about omega = sum_i r_i x f_i / |sum_i r_i . f_i| (columns of R(p) and F): p stays a
+    proper rotation for any F, inverted ones included (where the Newton polar decomposition would converge
+    to a reflection), and a warm start from the previous step's rotation needs one or two steps. Quaternions:
+    4 components carried instead of 9 (the local step is memory-bound)."""
+    return jnp.stack(_refine(_rows(f), [p[:, i] for i in range(4)], iterations), 1)
 
 
 def start_rotation(f, polar: int = 5, refine: int = 20):
-    """A first rotation per tet: the Newton polar rotation where det F > 0, else refined from identity."""
+    """(T, 4, N) a first rotation per tet: the Newton polar rotation where det F > 0, else refined from
+    identity."""
     r = polar_rotation(f, polar)
     eye = jnp.broadcast_to(jnp.eye(3, dtype=f.dtype)[None, :, :, None], f.shape)
-    return extract_rotation(f, jnp.where((det3(f) > 0)[:, None, None], r, eye), refine)
+    return extract_rotation(f, matrix_quat(jnp.where((det3(f) > 0)[:, None, None], r, eye)), refine)
 
 
 def deformation(xc, grad):
@@ -253,10 +284,10 @@ def node_forces(sys: System, q):
     per = jnp.stack([jnp.stack([q[i][0] * g[c][0] + q[i][1] * g[c][1] + q[i][2] * g[c][2] for i in range(3)], 1)
                      for c in range(4)], 1)  # (T, 4, 3, N)
     flat = per.reshape((-1,) + per.shape[2:])
-    flat = jnp.concatenate([flat, jnp.zeros((1,) + flat.shape[1:], flat.dtype)])
-    out = flat[sys.corners[:, 0]]
+    take = lambda e: flat.at[sys.corners[:, e]].get(mode="fill", fill_value=0.0)  # noqa: E731 (padding 4T: 0)
+    out = take(0)
     for e in range(1, sys.corners.shape[1]):
-        out = out + flat[sys.corners[:, e]]
+        out = out + take(e)
     return out
 
 
@@ -272,22 +303,23 @@ def _solve(sys: System, rhs):
 
 
 def local_targets(sys: System, par: Params, x_all, r, live=None):
-    """Per-tet weighted targets w_s R + w_v P_vol (T, 3, 3, N), det F (T, N) and the rotations R at x_all,
-    from the rotation guess r. Where J (or, with par.average, J~) is below 0.2 (a tet crushed or
-    inverted, e.g. by the skinning of a sharply bent joint) the volume target is R too. live: a traced
-    True to `fence` the intermediate results (inside the solver's loop)."""
+    """Per-tet weighted targets w_s R + w_v P_vol (rows, lists of (T, N)), det F (T, N) and the rotations R
+    at x_all (4 quaternion components (T, N)), from the guess r (the same form). Where J (or, with
+    par.average, J~) is below 0.2 (a tet crushed or inverted, e.g. by the skinning of a sharply bent joint)
+    the volume target is R too. live: a traced True to `fence` the intermediate results (inside the
+    solver's loop)."""
     xc = x_all[sys.tets]  # (T, 4, 3, N)
     g = [[sys.grad[:, c, j][:, None] for j in range(3)] for c in range(4)]
     f = fence([[sum(xc[:, c, i] * g[c][j] for c in range(4)) for j in range(3)] for i in range(3)], live)
-    rr = _refine(f, _rows(r), par.polar, live)
+    p = _refine(f, r, par.polar, live)
     j = _det(f)
     j_bar = jnp.mean(node_average(sys, j)[sys.tets], axis=1) if par.average else j  # (T, N)
-    scale = jnp.clip(j_bar, 0.2, 5.0) ** (-par.gamma)
-    rr, scale, j_bar = fence((rr, scale, j_bar), live)
+    scale, j_bar = fence((jnp.clip(j_bar, 0.2, 5.0) ** (-par.gamma), j_bar), live)
     ok = j_bar > 0.2
+    rr = quat_rows(p)  # a few products per entry from the fenced quaternion
     ws, wv = sys.w_shear[:, None], sys.w_volume[:, None]
     q = [[ws * rr[a][b] + wv * jnp.where(ok, f[a][b] * scale, rr[a][b]) for b in range(3)] for a in range(3)]
-    return q, j, rr
+    return q, j, p
 
 
 def project(x, hold, slack: float = 1.0, pin: bool = True):
@@ -313,7 +345,8 @@ def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r, hold=None):
 
     x, v (n_f, 3, N) free positions / velocities; xk, xk_new (n_k, 3, N) kinematic positions at the start
     and end of the step; vhat (n_f, 3, N) skinned velocity of the free nodes (the damping's reference);
-    a_ext (n_f, 3, N) external acceleration (gravity); r (T, 3, 3, N) the tets' rotations (warm start);
+    a_ext (n_f, 3, N) external acceleration (gravity); r (T, 4, N) the tets' rotations (unit quaternions,
+    the warm start);
     hold: None or the position constraints of `project`, applied after every global solve.
     Returns (x+, v+, det F (T, N) at x+, rotations).
     """
@@ -327,22 +360,22 @@ def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r, hold=None):
     if par.beta:
         ref = jnp.concatenate([x / h + vhat, xk / h + (xk_new - xk) / h])
         const = const + par.beta * deformation(ref[sys.tets], sys.grad)
-    const = _rows(w * const)
     y = x + h * v + h * h * a_ext
-    b = m * y / (h * h) + par.alpha * m * (x / h + vhat)
+    # G^T is linear: the constant part's node forces join the right-hand side once per step.
+    b = m * y / (h * h) + par.alpha * m * (x / h + vhat) + node_forces(sys, w * const)
 
     rho = par.chebyshev
 
     live = jnp.any(jnp.isfinite(v[:1]))  # the `fence` predicate: traced, its value does not matter (n_f = 0 too)
 
-    def local(xf, rot):  # the weighted targets plus the kinematic nodes' constant part
+    def local(xf, rot):  # the weighted targets' node forces G^T q
         q, _, rot = local_targets(sys, par, jnp.concatenate([xf, xk_new]), rot, live)
-        return [[q[i][j] + const[i][j] for j in range(3)] for i in range(3)], rot
+        return node_forces(sys, q), rot
 
     w_limit = par.limit * m / (h * h)
 
-    def solve(k, xf, x_prev, omega, q):  # the global step, the constraints, Chebyshev
-        rhs = b + node_forces(sys, q)
+    def solve(k, xf, x_prev, omega, force):  # the global step, the constraints, Chebyshev
+        rhs = b + force
         if par.limit and hold is not None:  # the limits' PD term: pull towards the projection of the iterate
             rhs = rhs + w_limit * project(xf, hold, pin=False)
         x_hat = project(_solve(sys, rhs), hold, par.slack if par.limit and hold is not None else 1.0)
@@ -352,18 +385,20 @@ def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r, hold=None):
                                                         4.0 / (4.0 - rho * rho * omega)))
         return omega * (x_hat - x_prev) + x_prev, omega
 
-    # The targets q travel in the loop carry (local step at the END of an iteration, the global step at the
-    # start of the next): a carry is a materialised buffer, where inside one iteration XLA fused the local
-    # step into the per-corner force concatenation and recomputed it for every corner and component (12x,
-    # measured: 24 of 30 ms).
+    # The local step's node forces travel in the loop carry (local step at the END of an iteration, the
+    # global step at the start of the next): a carry is a materialised buffer (n_f, 3, N). The targets q are
+    # never materialised: the per-corner force concatenation computes them from the fenced F, rotations and
+    # volume scale, a few products each (unfenced, XLA recomputed the whole local step per corner and
+    # component; fenced, each of q's 9 components was one more pass over memory).
     def body(k, carry):
-        xf, x_prev, omega, rot, q = carry
-        x_next, omega = solve(k, xf, x_prev, omega, q)
-        q, rot = local(x_next, rot)
-        return x_next, xf, omega, rot, q
+        xf, x_prev, omega, rot, force = carry
+        x_next, omega = solve(k, xf, x_prev, omega, force)
+        force, rot = local(x_next, rot)
+        return x_next, xf, omega, rot, force
 
-    q0, rot0 = local(y, _rows(r))
-    xf, x_prev, omega, r, q = jax.lax.fori_loop(0, par.iterations - 1, body, (y, y, jnp.ones((), x.dtype), rot0, q0))
-    x_new, _ = solve(par.iterations - 1, xf, x_prev, omega, q)
+    f0, rot0 = local(y, [r[:, i] for i in range(4)])
+    xf, x_prev, omega, r, force = jax.lax.fori_loop(0, par.iterations - 1, body,
+                                                    (y, y, jnp.ones((), x.dtype), rot0, f0))
+    x_new, _ = solve(par.iterations - 1, xf, x_prev, omega, force)
     j = det3(deformation(jnp.concatenate([x_new, xk_new])[sys.tets], sys.grad))
-    return x_new, (x_new - x) / h, j, _array(r)
+    return x_new, (x_new - x) / h, j, jnp.stack(r, 1)

@@ -12,9 +12,10 @@ a_ext = g - A_i g, so the template (a scan of a standing person, already sagged)
 rest pose, and a posed body (bent forward, lying, arms up) sags by the difference.
 
 Position constraints after every global solve (`pd.project`): inner-body contact (a node sinks at most
-half-way to its inner surface), a reach limit (|x - x^| <= reach x tissue depth) and, decided per step
-from the skinning itself, a pin: the free nodes of a tet that LBS crushes in this step's pose (a crease at
-a bent joint) follow their skinned place, with a ramp so the switch is smooth in time.
+half-way to its inner surface), a reach limit (|x - x^| <= reach x tissue depth) and, decided per frame
+from the skinning itself (interpolated over the substeps), a pin: the free nodes of a tet that LBS crushes
+in this frame's pose (a crease at a bent joint) follow their skinned place, with a ramp so the switch is
+smooth in time.
 
 Material from the tissue painting (`jsoft.sim.tissue`): a fat layer of thickness h as a shear layer has
 its fundamental mode at f = c_s / (4 h), c_s = sqrt(mu / rho), so each soft vertex's design frequency f and
@@ -58,8 +59,9 @@ class VolumeConfig:
     frames per compiled scan call; modulus_scale: multiplies mu = rho (4 h f)^2 (calibration: a one-layer
     region is not the infinite shear layer of that formula); max_speed: |v| above this (m/s) or a
     non-finite value is a blow-up; reach: a free node stays within reach x its tissue depth of its skinned
-    place (`pd.project`; 0 = off); crease: per step, the free nodes of a tet whose volume ratio under pure
-    skinning falls below crease + 0.3 are pulled towards their skinned place, fully at crease (0 = off);
+    place (`pd.project`; 0 = off); crease: per frame (linear in between), the free nodes of a tet whose
+    volume ratio under pure skinning falls below crease + 0.3 are pulled towards their skinned place,
+    fully at crease (0 = off);
     contact: the inner-body contact constraint of `pd.project` (off: an ablation); limit: contact and reach
     also as PD energy terms of weight limit x m / h^2 (`pd.Params.limit`; 0 = clamps only).
     """
@@ -223,8 +225,9 @@ class State(NamedTuple):
     volume_change (G, N) max |V_region / V_rest - 1| over frames, skin_volume_change (G, N) the same
     under pure skinning (what LBS alone does to the flesh), excess_volume_change (G, N) max |V_region /
     V_skinned - 1| (the material's own change); peak (N,) max skin |x - x^|, m;
-    rot (T, 3, 3, N) the tets' rotations (the PD local step's warm start); length (N,) frames of each
-    sequence, lead-in included (the statistics skip the padding after it)."""
+    rot (T, 4, N) the tets' rotations, unit quaternions (the PD local step's warm start); length (N,)
+    frames of each sequence, lead-in included (the statistics skip the padding after it); pin (n_f, N) the
+    crease pin (`_pin`) at the last frame's pose."""
 
     x: jax.Array
     v: jax.Array
@@ -243,6 +246,7 @@ class State(NamedTuple):
     peak: jax.Array
     rot: jax.Array
     length: jax.Array
+    pin: jax.Array
 
 
 def _blend(weights, G, t):
@@ -255,8 +259,14 @@ def _blend(weights, G, t):
 
 
 def _apply(a, p):
-    """a (n, 3, 3, N) times rest points p (n, 3) -> (n, 3, N)."""
-    return jnp.einsum("nijk,nj->nik", a, p)
+    """a (n, 3, 3, N) times rest points p (n, 3) -> (n, 3, N) (written out: an einsum is a batched dot)."""
+    return sum(a[:, :, j] * p[:, j, None, None] for j in range(3))
+
+
+def _gravity_frame(shape: Shape, nf: int, G, g):
+    """(n_f, 3, N) A_i g of the free nodes: the skinning's rotation part applied to g, blended per node."""
+    gk = sum(G[:, :, j] * g[j] for j in range(3))  # (K, 3, N)
+    return (shape.weights[:nf] @ gk.reshape(gk.shape[0], -1)).reshape(nf, 3, -1)
 
 
 def _skinned(shape: Shape, G, t):
@@ -284,33 +294,41 @@ def _frame(cfg: VolumeConfig, shape: Shape, state: State, inputs):
     S, h = cfg.substeps, par.h
     nf = state.x.shape[0]
     g = jnp.asarray(GRAVITY, jnp.float32)
+    # The frame's end pose is skinned once (the statistics need it too). A substep's skinned positions and
+    # gravity term are interpolated from the last frame's: the joint transforms are, and skinning is affine
+    # in them, so that is exact. The crease pin is interpolated too, where it was recomputed from the
+    # interpolated pose (the skinned det of every kept tet costs about one PD iteration per substep).
+    a, xh = _skinned(shape, G, t)
+    j_hat = _skinned_det(shape, xh)
+    pin_new = _pin(cfg, shape, j_hat) if cfg.crease > 0 else state.pin
+    xh_old = jnp.concatenate([state.xhat, state.xk])
+    ag_old, ag_new = _gravity_frame(shape, nf, state.G, g), _gravity_frame(shape, nf, G, g)
 
     def substep(s, carry):
-        x, v, xk, xhat, _, rot = carry
+        x, v, xk, xhat, rot = carry
         alpha = (s + 1).astype(jnp.float32) / S
-        a, xh = _skinned(shape, (1.0 - alpha) * state.G + alpha * G, (1.0 - alpha) * state.t + alpha * t)
-        xk_new, xhat_new = xh[nf:], xh[:nf]
+        xs = (1.0 - alpha) * xh_old + alpha * xh
+        xk_new, xhat_new = xs[nf:], xs[:nf]
         a_ext = jnp.zeros_like(x)
         if cfg.gravity:
-            a_ext = g[None, :, None] - jnp.einsum("nijk,j->nik", a[:nf], g)
-        pin = _pin(cfg, shape, _skinned_det(shape, xh)) if cfg.crease > 0 else jnp.zeros(x.shape[::2], x.dtype)
+            a_ext = g[None, :, None] - ((1.0 - alpha) * ag_old + alpha * ag_new)
+        pin = (1.0 - alpha) * state.pin + alpha * pin_new
         axis = xhat_new - xk_new[shape.inner]  # from the inner surface out to the skinned node
         depth = jnp.sqrt(jnp.sum(axis * axis, axis=1))
         hold = (xhat_new, pin, shape.reach, axis / jnp.maximum(depth, 1e-9)[:, None, :],
                 depth if cfg.contact else jnp.full_like(depth, 1e3))
-        x, v, j, rot = pd.step(shape.sys, par, x, v, xk, xk_new, (xhat_new - xhat) / h, a_ext, rot, hold)
-        return x, v, xk_new, xhat_new, j, rot
+        x, v, _, rot = pd.step(shape.sys, par, x, v, xk, xk_new, (xhat_new - xhat) / h, a_ext, rot, hold)
+        return x, v, xk_new, xhat_new, rot
 
-    j0 = jnp.ones((shape.sys.tets.shape[0], state.x.shape[-1]), jnp.float32)
-    x, v, xk, xhat, j, rot = jax.lax.fori_loop(0, S, substep, (state.x, state.v, state.xk, state.xhat, j0, state.rot))
-    a, xh = _skinned(shape, G, t)
+    x, v, xk, xhat, rot = jax.lax.fori_loop(0, S, substep, (state.x, state.v, state.xk, state.xhat, state.rot))
     x_all = jnp.concatenate([x, xk])
+    j = pd.det3(pd.deformation(x_all[shape.sys.tets], shape.sys.grad))  # once per frame, not per substep
     skin = x_all[shape.skin]
     u = skin - xh[shape.skin]
     a_skin = a[shape.skin]
-    j_hat = _skinned_det(shape, xh)
     # Delta = A^-1 u = cof(A)^T u / det A (closed form); exactly 0 on kinematic skin.
-    delta = jnp.einsum("njik,njk->nik", pd.cofactor(a_skin), u) / pd.det3(a_skin)[:, None, :]
+    cof = pd.cofactor(a_skin)
+    delta = sum(cof[:, c] * u[:, c, None] for c in range(3)) / pd.det3(a_skin)[:, None, :]
     delta = delta * shape.skin_free[:, None, None]
     sys = shape.sys
     onehot = jax.nn.one_hot(sys.group, sys.group_volume.shape[0], dtype=jnp.float32).T  # (G, T)
@@ -334,7 +352,7 @@ def _frame(cfg: VolumeConfig, shape: Shape, state: State, inputs):
     v = jnp.where(dead[None, None], 0.0, v)
     delta = jnp.where(dead[None, None], 0.0, delta)
     skin = jnp.where(dead[None, None], xh[shape.skin], skin)
-    rot = jnp.where(dead[None, None, None], jnp.eye(3, dtype=x.dtype)[None, :, :, None], rot)
+    rot = jnp.where(dead[None, None], jnp.array([1.0, 0.0, 0.0, 0.0], x.dtype)[None, :, None], rot)
     # Bookkeeping over the output frames only: the lead-in's point-reflected poses bend joints past
     # their range (hyperextended knees), where the skinning alone inverts ~1,000 tets (measured).
     # and not in the padding after a sequence's end (its frozen last pose is a sudden stop).
@@ -348,7 +366,7 @@ def _frame(cfg: VolumeConfig, shape: Shape, state: State, inputs):
                 during(jnp.maximum(state.skin_volume_change, change_of(v_skin, vol_rest)), state.skin_volume_change),
                 during(jnp.maximum(state.excess_volume_change, change_of(v_sim, v_skin)), state.excess_volume_change),
                 during(jnp.maximum(state.peak, jnp.sqrt(jnp.max(jnp.sum(u * u, axis=1), axis=0))), state.peak), rot,
-                state.length)
+                state.length, pin_new)
     return new, (skin, delta)
 
 
@@ -367,8 +385,10 @@ def _start(cfg: VolumeConfig, shape: Shape, G0, t0, G1, t1, length) -> State:
     zi = jnp.zeros((n,), jnp.int32)
     rot = pd.start_rotation(pd.deformation(x0[shape.sys.tets], shape.sys.grad))
     zg = jnp.zeros((shape.sys.group_volume.shape[0], n), jnp.float32)
+    pin = _pin(cfg, shape, _skinned_det(shape, x0)) if cfg.crease > 0 else jnp.zeros((nf, n), jnp.float32)
     return State(x0[:nf], (x1[:nf] - x0[:nf]) * cfg.fps, x0[nf:], x0[:nf], G0, t0, jnp.zeros((), jnp.int32),
-                 zi - 1, zi, zi, jnp.ones((n,), jnp.float32), zg, zg, zg, jnp.zeros((n,), jnp.float32), rot, length)
+                 zi - 1, zi, zi, jnp.ones((n,), jnp.float32), zg, zg, zg, jnp.zeros((n,), jnp.float32), rot, length,
+                 pin)
 
 
 # ---------------------------------------------------------------------------------------------------
