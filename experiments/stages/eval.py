@@ -301,6 +301,12 @@ def write_report(run: Path, metrics: dict, renders: dict, claims: list[str]) -> 
         lines += [f"- `{s['name']}`: best {s['best']['overrides']} at {s['best']['validation_mm']:.3f} mm; "
                   + ", ".join(f"{v['overrides']}: {v['validation_mm']:.3f}" for v in s["variants"]) for s in ev["sweeps"]]
         lines += [""]
+    else:
+        lines += ["## Sweeps (validation only)", "", "This run folder has no sweep records: `sweep` is tuning and not "
+                  "part of `all` (`python -m experiments.run sweep --config ... --grid regress.ar_order=0,2,4` "
+                  "writes `sweeps/<name>.json`; run before `eval`, they are listed here). The default config's "
+                  "settings were selected by the sweeps whose records are in the repository's "
+                  "`docs/measurements/sweeps/`.", ""]
     curves = [f for f in ("ae_curves.png", "regress_curves.png") if (run / "figures" / f).exists()]
     if curves:
         lines += ["## Training convergence", "", "Train and validation vertex error against the training step (seed 0). "
