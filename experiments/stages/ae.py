@@ -303,9 +303,10 @@ def _compare(args, cfg, run_dir, body, faces, deltas, subj, rests, tests, curves
                                   for g, (d, s, r, n) in tests.items()}
         timings[str(latent)] = {"train_s": t_train.s, "steps_per_s": history.get("steps_per_s"),
                                 "final_loss": float(history["loss"][-1]) if history["loss"] else None}
-        print(f"ae: latent {latent}: PCA " + ", ".join(f"{g} {np.mean(v[0]):.2f}" for g, v in values[f"pca_{latent}"].items())
-              + " | AE " + ", ".join(f"{g} {np.mean(v[0]):.2f}" for g, v in values[f"ae_{latent}"].items())
-              + f" (sequence means; {t_train.s:.0f} s)")
+        mean = lambda v, g: np.average(v[0], weights=tests[g][3])  # noqa: E731  (frame-weighted, as Table 1)
+        print(f"ae: latent {latent}: PCA " + ", ".join(f"{g} {mean(v, g):.2f}" for g, v in values[f"pca_{latent}"].items())
+              + " | AE " + ", ".join(f"{g} {mean(v, g):.2f}" for g, v in values[f"ae_{latent}"].items())
+              + f" mm ({t_train.s:.0f} s)")
         if distributed.is_main():
             api.save(run_dir / f"soft_ae_{latent}.msgpack", params, {"format": "jsoft-soft-ae-1", "config": config._asdict()})
         if latent == a["latent"]:
