@@ -89,8 +89,12 @@ def errors(reconstruct, deltas, rests, subj, faces, lengths=None, chunk: int = 5
     frames per sequence `lengths`, also "per_sequence_mm" (N,), each sequence's mean."""
     from jsoft.models.soft_ae import normal_error
 
-    fn = jax.jit(jax.vmap(lambda d, r: (jnp.mean(jnp.linalg.norm(reconstruct(d[None])[0] - d, axis=-1)),
-                                        normal_error(r, d, reconstruct(d[None])[0], faces))))
+    def per_frame(d, r):  # one batched reconstruction; the normal error per frame
+        rec = reconstruct(d)
+        return (jnp.mean(jnp.linalg.norm(rec - d, axis=-1), -1),
+                jax.vmap(lambda *a: normal_error(*a, faces))(r, d, rec))
+
+    fn = jax.jit(per_frame)
     mm, normal = [], []
     for i in range(0, len(deltas), chunk):
         e = fn(jnp.asarray(deltas[i:i + chunk]), jnp.asarray(rests[subj[i:i + chunk]]))
@@ -103,11 +107,12 @@ def errors(reconstruct, deltas, rests, subj, faces, lengths=None, chunk: int = 5
     return out
 
 
-def table_of(values: dict, frames: dict, sizes, seed: int) -> tuple[list[dict], list[dict]]:
+def table_of(values: dict, frames: dict, sizes, seed: int, normals: dict | None = None) -> tuple[list[dict], list[dict]]:
     """Table 1 with intervals, and AE - PCA paired differences, from per-sequence errors.
 
     values {"pca_<dim>" | "ae_<dim>": {group: [[mm per sequence] per seed]}}, frames {group: [frames per
-    sequence]} -> (rows {"method", "dim", "seeds", "<group>_mm", "<group>_ci95"}, comparisons {"dim", "group",
+    sequence]}, normals (optional) {the same keys: {group: mean normal error |1 - n.n'|, seed 0}} -> (rows
+    {"method", "dim", "seeds", "<group>_mm", "<group>_ci95", "<group>_normal"}, comparisons {"dim", "group",
     "difference", "ci95", "win"}): means and 95 % bootstrap intervals over test sequences and seeds
     (`jsoft.stats`); AE beats PCA only where the paired interval lies below zero.
     """
@@ -121,6 +126,8 @@ def table_of(values: dict, frames: dict, sizes, seed: int) -> tuple[list[dict], 
             for g, per_seed in v.items():
                 mean, ci = bootstrap_ci(per_seed, frames[g], seed=seed)
                 row[f"{g}_mm"], row[f"{g}_ci95"] = mean, list(ci)
+                if normals:
+                    row[f"{g}_normal"] = normals[f"{method}_{dim}"][g]
             rows.append(row)
         for g in frames:
             diff, ci = bootstrap_ci(paired(values[f"ae_{dim}"][g], values[f"pca_{dim}"][g]), frames[g], seed=seed)
@@ -173,7 +180,7 @@ def figure(table, path) -> None:
         for method, style in (("pca", "o--"), ("ae", "s-")):
             rows = sorted((r for r in table if r["method"] == method), key=lambda r: r["dim"])
             mean = np.array([r[f"{split}_mm"] for r in rows])
-            ci = np.array([r.get(f"{split}_ci95", [m, m]) for r, m in zip(rows, mean)]).reshape(-1, 2)
+            ci = np.array([r[f"{split}_ci95"] for r in rows]).reshape(-1, 2)
             ax.errorbar([r["dim"] for r in rows], mean, yerr=np.abs(ci - mean[:, None]).T, fmt=style, capsize=3,
                         label=method.upper())
         ax.set_title({"new_motion": "held-out motions", "new_body": "held-out bodies"}[split])
@@ -267,9 +274,18 @@ def _extra_seeds(args, cfg, run_dir, faces, deltas, subj, rests, tests) -> None:
         for g, (d, s, r, n) in tests.items():
             per_seed[g].append(errors(lambda x, p=params: soft_ae.reconstruct(p, x), d, r, s, faces, n)["per_sequence_mm"])
     values = dict(m["values"], **{key: per_seed})
-    table, comparisons = table_of(values, m["frames"], sorted({r["dim"] for r in m["table"]}), cfg["seed"])
+    table, comparisons = table_of(values, m["frames"], sorted({r["dim"] for r in m["table"]}), cfg["seed"], m["normals"])
     update_metrics(run_dir, "ae", dict(m, seeds=max(args.seeds, 1), values=values, table=table,
                                        comparisons=comparisons, ae_beats_pca_everywhere=all(c["win"] for c in comparisons)))
+
+
+def _score(values: dict, normals: dict, key: str, reconstruct, tests, faces) -> None:
+    """Seed 0's per-sequence errors of one reconstruction on every test group into values[key], its mean
+    normal errors into normals[key] (`table_of`'s inputs)."""
+    values[key], normals[key] = {}, {}
+    for g, (d, s, r, n) in tests.items():
+        e = errors(reconstruct, d, r, s, faces, n)
+        values[key][g], normals[key][g] = [e["per_sequence_mm"]], e["normal"]
 
 
 def _compare(args, cfg, run_dir, body, faces, deltas, subj, rests, tests, curves_data, load_s) -> None:
@@ -285,12 +301,11 @@ def _compare(args, cfg, run_dir, body, faces, deltas, subj, rests, tests, curves
     print(f"ae: {len(deltas)} training frames, test: " + ", ".join(f"{k} {len(v[0])}" for k, v in tests.items()))
     with Timer() as t_pca:
         pca_full = _pca(cfg, deltas, a["pca_dim_factor"] * max(sizes))
-    values, timings, kept, curves = {}, {}, None, {}
+    values, normals, timings, kept, curves = {}, {}, {}, None, {}
     for latent in sizes:
         pca_l = pca_lib.truncate(pca_full, latent)
         rec_pca = lambda d, p=pca_l: pca_lib.reconstruct(p, d.reshape(d.shape[0], -1)).reshape(d.shape)  # noqa: E731
-        values[f"pca_{latent}"] = {g: [errors(rec_pca, d, r, s, faces, n)["per_sequence_mm"]]
-                                   for g, (d, s, r, n) in tests.items()}
+        _score(values, normals, f"pca_{latent}", rec_pca, tests, faces)
         with Timer() as t_train:
             params, config, history = train_ae(deltas, subj, rests, faces, a, latent, cfg["seed"],
                                                run_dir / "logs" / f"ae_{latent}_ckpt", not args.force, pca_full,
@@ -299,8 +314,7 @@ def _compare(args, cfg, run_dir, body, faces, deltas, subj, rests, tests, curves
             vd, vs, vr = curves_data["validation"]
             curves[f"AE {latent}"] = curve_of(history, errors(rec_pca, vd, vr, vs, faces)["mm"])
         rec_ae = lambda d, p=params: soft_ae.reconstruct(p, d)  # noqa: E731
-        values[f"ae_{latent}"] = {g: [errors(rec_ae, d, r, s, faces, n)["per_sequence_mm"]]
-                                  for g, (d, s, r, n) in tests.items()}
+        _score(values, normals, f"ae_{latent}", rec_ae, tests, faces)
         timings[str(latent)] = {"train_s": t_train.s, "steps_per_s": history.get("steps_per_s"),
                                 "final_loss": float(history["loss"][-1]) if history["loss"] else None}
         mean = lambda v, g: np.average(v[0], weights=tests[g][3])  # noqa: E731  (frame-weighted, as Table 1)
@@ -317,10 +331,11 @@ def _compare(args, cfg, run_dir, body, faces, deltas, subj, rests, tests, curves
     api.save(run_dir / "soft_ae.msgpack", params, {"format": "jsoft-soft-ae-1", "config": config._asdict()})
     (run_dir / "figures").mkdir(exist_ok=True)
     frames = {g: [int(x) for x in t[3]] for g, t in tests.items()}
-    table, comparisons = table_of(values, frames, sizes, cfg["seed"])
+    table, comparisons = table_of(values, frames, sizes, cfg["seed"], normals)
     if tests:
         figure(table, run_dir / "figures" / "ae_vs_pca.png")
-    update_metrics(run_dir, "ae", {"table": table, "values": values, "frames": frames, "comparisons": comparisons,
+    update_metrics(run_dir, "ae", {"table": table, "values": values, "normals": normals, "frames": frames,
+                                   "comparisons": comparisons,
                                    "latent": a["latent"], "ae_beats_pca_everywhere": all(c["win"] for c in comparisons),
                                    "train_frames": int(len(deltas)), "timings": timings, "curves": curves,
                                    "load_s": load_s, "pca_s": t_pca.s, "seeds": 1})

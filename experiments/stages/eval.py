@@ -98,7 +98,7 @@ def plot_speed(curves: dict, path: Path) -> None:
     for key, (c, ls, label) in styles.items():
         if key in curves:
             ax.plot(curves["beta1"], curves[key], color=c, linestyle=ls, marker="o", ms=3, label=label)
-            if key in ("truth", "ours") and key in curves.get("ci95", {}):  # the two the claim compares
+            if key in ("truth", "ours"):  # the two the claim compares
                 lo, hi = np.asarray(curves["ci95"][key]).T
                 ax.fill_between(curves["beta1"], lo, hi, color=c, alpha=0.15, lw=0)
     ax.set_xlabel("beta[1] (negative = heavier)")
@@ -205,9 +205,8 @@ def _ci(c: dict) -> str:
 
 def _speed_rows(curves: dict) -> list[dict]:
     models = [k for k in curves if k not in ("beta1", "ci95")]
-    ci = curves.get("ci95", {})
-    return [{"beta1": f"{b:+.1f}", **{m: (f"{curves[m][i]:.1f} [{ci[m][i][0]:.1f}, {ci[m][i][1]:.1f}]" if m in ci
-                                       else f"{curves[m][i]:.1f}") for m in models}}
+    ci = curves["ci95"]
+    return [{"beta1": f"{b:+.1f}", **{m: f"{curves[m][i]:.1f} [{ci[m][i][0]:.1f}, {ci[m][i][1]:.1f}]" for m in models}}
             for i, b in enumerate(curves["beta1"])]
 
 
@@ -376,13 +375,13 @@ def claims_of(summary: dict, curves: dict) -> list[str]:
                 out.append(f"fitted protocol, {g}, {k}: ours {_ci(a)} vs {other} {_ci(b)}: {verdict}.")
     for m in ("ours", "dyna_phi", "truth"):
         if m in curves:
-            c, ci = np.asarray(curves[m]), curves.get("ci95", {}).get(m)
-            at = (lambda i: f"{c[i]:.1f} [{ci[i][0]:.1f}, {ci[i][1]:.1f}]") if ci else (lambda i: f"{c[i]:.1f}")  # noqa: E731
-            apart = f"; the end points' intervals {'do not overlap' if ci[0][0] > ci[-1][1] or ci[-1][0] > ci[0][1] else 'overlap'}" if ci else ""
+            c, ci = np.asarray(curves[m]), curves["ci95"][m]
+            at = lambda i: f"{c[i]:.1f} [{ci[i][0]:.1f}, {ci[i][1]:.1f}]"  # noqa: E731
+            apart = "do not overlap" if ci[0][0] > ci[-1][1] or ci[-1][0] > ci[0][1] else "overlap"
             mono = bool(np.all(np.diff(c) <= 1e-6))
             out.append(f"speed vs beta[1], {m}: {at(0)} mm/s at beta1 = {curves['beta1'][0]} to {at(-1)} mm/s at "
                        f"{curves['beta1'][-1]} (range ratio {c.max() / max(c.min(), 1e-9):.2f}), means "
-                       f"{'monotone' if mono else 'not monotone'}{apart}.")
+                       f"{'monotone' if mono else 'not monotone'}; the end points' intervals {apart}.")
     return out
 
 
