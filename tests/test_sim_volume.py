@@ -142,7 +142,7 @@ def test_squash_keeps_volume_at_poisson_049():
         xk = nodes[order][len(free):].copy()
         xk[: nv, 1] -= 0.01
         x, _, j = run(sys, par, nodes[order][: len(free)], xk, 120)
-        change[nu] = abs(float(np.sum(np.asarray(sys.volume) * j) / np.sum(np.asarray(sys.volume)) - 1.0))
+        change[nu] = abs(float(np.sum(np.asarray(sys.volume)[:, 0] * j) / np.sum(np.asarray(sys.volume)) - 1.0))
     assert change[0.49] < 0.02
     assert change[0.49] < 0.3 * change[0.0]
 
@@ -196,8 +196,45 @@ def test_position_constraints_contact_reach_and_pin():
     depth = jnp.full((3, 1), 0.02)
     x = jnp.array([[0.0, -0.05, 0.0], [0.1, 0.0, 0.0], [0.003, 0.004, 0.0]])[..., None]
     pin = jnp.array([[0.0], [0.0], [1.0]])
-    out = np.asarray(pd.project(x, (target, pin, jnp.full((3,), 0.03), normal, depth)))[..., 0]
+    out = np.asarray(pd.project(x, (target, pin, jnp.full((3, 1), 0.03), normal, depth)))[..., 0]
     np.testing.assert_allclose(out[0], [0.0, -0.01, 0.0], atol=1e-7)  # contact: -depth / 2
     np.testing.assert_allclose(out[1], [0.03, 0.0, 0.0], atol=1e-7)  # strain limit
     np.testing.assert_allclose(out[2], 0.0, atol=1e-7)  # pinned to the skinning
     assert pd.project(x, None) is x
+
+
+def test_sparse_rows_and_conjugate_gradient_match_the_dense_inverse():
+    """The sparse rows reproduce K (the Cholesky inverse's inverse) and CG converges to the dense solve."""
+    nodes, t, nv = block(layers=2)
+    free = np.arange(len(nodes)) >= nv  # the top layer kinematic
+    order = np.concatenate([np.flatnonzero(free), np.flatnonzero(~free)])
+    inv = np.argsort(order)
+    sys, _ = system(nodes[order], inv[t], int(free.sum()), alpha=15.0)
+    k = np.linalg.inv(np.asarray(sys.k_inv, np.float64))
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.normal(size=(int(free.sum()), 3, 2)), jnp.float32)
+    np.testing.assert_allclose(np.asarray(pd.matvec(sys, x)), np.einsum("ab,bck->ack", k, np.asarray(x)),
+                               rtol=2e-3, atol=2e-3 * np.abs(k).max())
+    rhs = pd.matvec(sys, x)  # K x: the solution is x
+    exact = np.asarray(pd._solve(sys, rhs))
+    np.testing.assert_allclose(exact, np.asarray(x), atol=1e-3)
+    err = lambda y: float(np.linalg.norm(np.asarray(y) - exact) / np.linalg.norm(exact))  # noqa: E731
+    near = x + 0.1 * jnp.asarray(rng.normal(size=x.shape), jnp.float32)
+    assert err(pd.conjugate_gradient(sys, rhs, near, 5)) < 0.1 * err(near)  # the warm start improves fast
+    assert err(pd.conjugate_gradient(sys, rhs, jnp.zeros_like(x), 40)) < 1e-3
+
+
+def test_a_batch_of_mixed_shapes_matches_each_shape_alone():
+    """With the sparse solve a batch mixes shapes: each sequence gets what it gets in a batch of its own."""
+    body = toy_body()
+    betas = [np.zeros(body.num_betas, np.float32), np.array([0.0, 1.0, 0.0, 0.0], np.float32)]
+    cfg = VolumeConfig(chunk=30, burn_in=10, cg=5)
+    theta, trans = gentle_motion(body, frames=60)
+    mixed = VolumeSimulator(body, cfg, batch=2, betas=betas[1:])
+    jobs = [Job(f"shape{i}", b, theta, trans) for i, b in enumerate(betas)]
+    together = [ev for ev in mixed.stream(jobs) if hasattr(ev, "offsets")]
+    out = {i: np.concatenate([ev.offsets for ev in together if ev.job == i]) for i in range(2)}
+    assert np.abs(out[0] - out[1]).max() > 1e-4  # the shapes differ
+    for i, job in enumerate(jobs):
+        alone = mixed.simulate_one(job).offsets
+        np.testing.assert_allclose(out[i], alone, atol=1e-5)  # rounding (0.01 mm) vs > 0.1 mm apart

@@ -16,12 +16,14 @@ from typing import NamedTuple
 import numpy as np
 
 from jsoft.body.regions import (
+    PARTS,
     STIFF,
     PopulationStats,
     Regions,
     breast_prominence,
     breast_score,
     fat_proxy,
+    joint_parts,
     paint,
     population_stats,
 )
@@ -130,6 +132,24 @@ def tissue(body, beta=None, regions: Regions | None = None, *, stats: Population
     params = TissueParams(freq.astype(np.float32), zeta.astype(np.float32), thickness.astype(np.float32),
                           soft.astype(np.float32))
     return params, ShapeInfo(float(phi_v), proxy, b, prom)
+
+
+def with_base_layer(body, params: TissueParams, phi: float, thickness: float, freq: float,
+                    bare: tuple[str, ...] = ("head", "hand", "foot"), fat: float = 0.15) -> TissueParams:
+    """The painted parameters with a thin muscle-and-skin layer under every other vertex: where the painted
+    tissue is thinner than `thickness` x clip(1 + fat phi, 0.3, 2) (m), that layer at `freq` Hz replaces it.
+    Vertices skinned mostly (> 0.5) to a `bare` part (rig parts of `jsoft.body.regions`) keep the painting:
+    the skin there lies on bone. Real flesh moves everywhere (real 4D data: every vertex), the painted
+    regions alone leave two thirds of the body kinematic."""
+    parts = joint_parts(body.joint_names)
+    onehot = np.array([[p == q for q in PARTS] for p in parts], np.float64)  # (K, P)
+    part_w = np.asarray(body.weights, np.float64) @ onehot  # (V, P)
+    on_bone = part_w[:, [PARTS.index(p) for p in bare]].sum(1) > 0.5
+    h = thickness * float(np.clip(1.0 + fat * phi, *THICKNESS_FACTOR_RANGE))
+    add = ~on_bone & (np.asarray(params.thickness) < h)
+    return TissueParams(np.where(add, freq, params.freq).astype(np.float32), params.zeta,
+                        np.where(add, h, params.thickness).astype(np.float32),
+                        np.where(add, 1.0, params.soft).astype(np.float32))
 
 
 def uniform_tissue(num_vertices: int, freq: float, zeta: float, thickness: float, soft=None) -> TissueParams:

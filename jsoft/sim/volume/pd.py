@@ -42,7 +42,11 @@ class Params(NamedTuple):
     averaged over the tet's nodes (F-bar, no locking, but not a projection: it blew up on the default body,
     docs/measurements/volume.md), else the tet's own det F; limit: the contact and reach constraints of
     `project` also as PD energy terms, weight limit x m / h^2 per free node (0 = only the clamps after the
-    solve, which do not converge where they bind), the clamps then at slack x their bounds (a safety net)."""
+    solve, which do not converge where they bind), the clamps then at slack x their bounds (a safety net);
+    cg: the global step by this many Jacobi-preconditioned conjugate-gradient iterations on the sparse
+    matrix, warm-started from the current iterate (0 = the dense inverse). The matrix is dominated by its
+    mass term M / h^2, so its inverse decays ~6x per mesh hop and a few iterations suffice; their cost
+    grows with the free nodes, the dense inverse's with their square."""
 
     h: float
     iterations: int = 10
@@ -55,16 +59,21 @@ class Params(NamedTuple):
     average: bool = False
     limit: float = 0.0
     slack: float = 1.5
+    cg: int = 0
 
 
 class System(NamedTuple):
-    """Per-shape solver arrays (jnp, no sequence axis). Nodes are numbered free first (n_f of them).
+    """Per-shape solver arrays (jnp). Nodes are numbered free first (n_f of them); the arrays that depend on
+    the shape end in a sequence axis S: 1 for one shape shared by the batch, N for one shape per sequence
+    (`stack`); the topology is shared.
 
-    tets (T, 4) int32; grad (T, 4, 3) shape-function gradients g_c (F = sum_c x_c g_c^T); w_shear,
-    w_volume (T,) PD weights; node_tets (n, D) tet ids of each node (padding T), node_w (n, D) their rest
-    volume share (rows sum to 1); corners (n_f, E) positions in the flattened (T, 4) corner array
-    (padding 4T); mass (n_f,) kg; k_inv (n_f, n_f) inverse of the global matrix; group (T,) int32 and
-    group_volume (G,) m^3 for per-region volume bookkeeping.
+    tets (T, 4) int32; grad (T, 4, 3, S) shape-function gradients g_c (F = sum_c x_c g_c^T); w_shear,
+    w_volume (T, S) PD weights; node_tets (n, D) tet ids of each node (padding T), node_w (n, D, S) their
+    rest volume share (rows sum to 1); corners (n_f, E) positions in the flattened (T, 4) corner array
+    (padding 4T); mass (n_f, S) kg; k_inv (n_f, n_f) inverse of the global matrix (one shape only; (0, 0)
+    with params.cg); k_diag (n_f, S), k_nbr (n_f, D') free neighbours (padding n_f), k_off (n_f, D', S):
+    the same matrix in sparse rows; volume (T, S) m^3; group (T,) int32 and group_volume (G, S) m^3 for
+    per-region volume bookkeeping.
     """
 
     tets: jax.Array
@@ -76,6 +85,9 @@ class System(NamedTuple):
     corners: jax.Array
     mass: jax.Array
     k_inv: jax.Array
+    k_diag: jax.Array
+    k_nbr: jax.Array
+    k_off: jax.Array
     volume: jax.Array
     group: jax.Array
     group_volume: jax.Array
@@ -114,17 +126,36 @@ def build_system(rest_nodes, tets, num_free: int, mu, lam, density: float, param
     lap = laplacian(tets, grad, w_s + w_v, n)[:num_free, :num_free].toarray()
     k = (1.0 + params.beta / h) * lap
     k[np.diag_indices(num_free)] += node_mass[:num_free] * (1.0 + params.alpha * h + params.limit) / h ** 2
-    k_inv = scipy.linalg.cho_solve(scipy.linalg.cho_factor(k), np.eye(num_free)) if num_free else k
+    if params.cg or not num_free:
+        k_inv = np.zeros((0, 0))
+    else:
+        k_inv = scipy.linalg.cho_solve(scipy.linalg.cho_factor(k), np.eye(num_free))
+    diag, nbr, off = sparse_rows(scipy.sparse.csr_matrix(k), tets, num_free)
     flat = tets.ravel()
     corner_table = incidence(flat, n)  # positions in flat, padded with 4T
     node_tets = np.where(corner_table < len(flat), corner_table // 4, len(tets)).astype(np.int32)
     share = np.where(node_tets < len(tets), np.append(vol, 0.0)[node_tets], 0.0)
     node_w = share / np.maximum(share.sum(1, keepdims=True), 1e-30)
     group = np.zeros(len(tets), np.int32) if group is None else np.asarray(group, np.int32)
-    f32 = lambda a: jnp.asarray(np.asarray(a, np.float32))  # noqa: E731
+    f32 = lambda a: jnp.asarray(np.asarray(a, np.float32)[..., None])  # noqa: E731 (the sequence axis, S = 1)
     return System(jnp.asarray(tets), f32(grad), f32(w_s), f32(w_v), jnp.asarray(node_tets), f32(node_w),
-                  jnp.asarray(corner_table[:num_free].astype(np.int32)), f32(node_mass[:num_free]), f32(k_inv),
-                  f32(vol), jnp.asarray(group), f32(np.bincount(group, vol, minlength=num_groups)))
+                  jnp.asarray(corner_table[:num_free].astype(np.int32)), f32(node_mass[:num_free]),
+                  jnp.asarray(np.asarray(k_inv, np.float32)), f32(diag), jnp.asarray(nbr), f32(off), f32(vol),
+                  jnp.asarray(group), f32(np.bincount(group, vol, minlength=num_groups)))
+
+
+SHARED = ("tets", "node_tets", "corners", "k_inv", "k_nbr", "group")  # System fields without a sequence axis
+
+
+def stack(systems) -> System:
+    """One System whose sequence axis holds the given shapes' (same topology), in order; the dense inverse
+    is per shape, so a stack of several uses the sparse solve (params.cg)."""
+    first = systems[0]
+    out = {f: (getattr(first, f) if f in SHARED else jnp.concatenate([getattr(s, f) for s in systems], axis=-1))
+           for f in System._fields}
+    if len(systems) > 1:
+        out["k_inv"] = jnp.zeros((0, 0), jnp.float32)
+    return System(**out)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -272,15 +303,15 @@ def start_rotation(f, polar: int = 5, refine: int = 20):
 
 
 def deformation(xc, grad):
-    """F (T, 3, 3, N) from corner positions xc (T, 4, 3, N) and gradients (T, 4, 3): F = sum_c x_c g_c^T."""
-    return sum(xc[:, c, :, None, :] * grad[:, c, None, :, None] for c in range(4))
+    """F (T, 3, 3, N) from corner positions xc (T, 4, 3, N) and gradients (T, 4, 3, S): F = sum_c x_c g_c^T."""
+    return sum(xc[:, c, :, None, :] * grad[:, c, None] for c in range(4))
 
 
 def node_forces(sys: System, q):
     """G^T q summed per free node: q (T, 3, 3, N) or nested lists -> (n_f, 3, N); corner force q g_c,
     gathered through the node-to-corner table (no scatter)."""
     q = _rows(q)
-    g = [[sys.grad[:, c, j][:, None] for j in range(3)] for c in range(4)]
+    g = [[sys.grad[:, c, j] for j in range(3)] for c in range(4)]
     per = jnp.stack([jnp.stack([q[i][0] * g[c][0] + q[i][1] * g[c][1] + q[i][2] * g[c][2] for i in range(3)], 1)
                      for c in range(4)], 1)  # (T, 4, 3, N)
     flat = per.reshape((-1,) + per.shape[2:])
@@ -294,11 +325,61 @@ def node_forces(sys: System, q):
 def node_average(sys: System, per_tet):
     """Rest-volume-weighted mean over each node's tets: (T, N) -> (n, N)."""
     pad = jnp.concatenate([per_tet, jnp.zeros((1,) + per_tet.shape[1:], per_tet.dtype)])
-    return jnp.einsum("nd,ndk->nk", sys.node_w, pad[sys.node_tets])
+    return jnp.sum(sys.node_w * pad[sys.node_tets], axis=1)
 
 
-def _solve(sys: System, rhs):
+def sparse_rows(k: scipy.sparse.csr_matrix, tets, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The (n, n) matrix over the first n nodes as diagonal (n,), neighbour ids (n, D) (padding n) and
+    entries (n, D); the neighbours are the nodes sharing a tet (the topology, so every shape of a mesh
+    gets the same table, whatever its entries)."""
+    rows = np.repeat(tets, 4, axis=1).ravel()
+    cols = np.tile(tets, (1, 4)).ravel()
+    pick = (rows < n) & (cols < n) & (rows != cols)
+    pairs = np.unique(np.stack([rows[pick], cols[pick]], 1), axis=0)
+    count = np.bincount(pairs[:, 0], minlength=n)
+    width = max(int(count.max()) if len(pairs) else 0, 1)
+    slot = np.arange(len(pairs)) - np.concatenate([[0], np.cumsum(count)[:-1]])[pairs[:, 0]]
+    nbr = np.full((n, width), n, np.int32)
+    off = np.zeros((n, width))
+    nbr[pairs[:, 0], slot] = pairs[:, 1]
+    off[pairs[:, 0], slot] = np.asarray(k[pairs[:, 0], pairs[:, 1]]).ravel()
+    return k.diagonal()[:n], nbr, off
+
+
+def matvec(sys: System, x):
+    """K x for x (n_f, 3, N) from the sparse rows (one gather of the neighbours)."""
+    near = x.at[sys.k_nbr].get(mode="fill", fill_value=0.0)  # (n_f, D, 3, N)
+    return sys.k_diag[:, None] * x + jnp.sum(sys.k_off[:, :, None] * near, axis=1)
+
+
+def conjugate_gradient(sys: System, rhs, x0, iterations: int):
+    """K x = rhs by `iterations` Jacobi-preconditioned CG steps from x0, every (component, sequence)
+    column its own system: (n_f, 3, N) -> (n_f, 3, N)."""
+    inv_d = (1.0 / sys.k_diag)[:, None]
+    x = x0
+    r = rhs - matvec(sys, x)
+    z = inv_d * r
+    p = z
+    rz = jnp.sum(r * z, axis=0)
+    tiny = jnp.finfo(rhs.dtype).tiny
+    for _ in range(iterations):
+        kp = matvec(sys, p)
+        a = rz / jnp.maximum(jnp.sum(p * kp, axis=0), tiny)
+        x = x + a * p
+        r = r - a * kp
+        z = inv_d * r
+        rz_new = jnp.sum(r * z, axis=0)
+        p = z + (rz_new / jnp.maximum(rz, tiny)) * p
+        rz = rz_new
+    return x
+
+
+def _solve(sys: System, rhs, x0=None, cg: int = 0):
+    if cg:
+        return conjugate_gradient(sys, rhs, rhs * 0.0 if x0 is None else x0, cg)
     n, c, k = rhs.shape
+    if sys.k_inv.shape[0] != n:
+        raise ValueError("the dense solve needs one shape per batch and its inverse (params.cg = 0 when built)")
     return (sys.k_inv @ rhs.reshape(n, c * k)).reshape(n, c, k)
 
 
@@ -309,7 +390,7 @@ def local_targets(sys: System, par: Params, x_all, r, live=None):
     the volume target is R too. live: a traced True to `fence` the intermediate results (inside the
     solver's loop)."""
     xc = x_all[sys.tets]  # (T, 4, 3, N)
-    g = [[sys.grad[:, c, j][:, None] for j in range(3)] for c in range(4)]
+    g = [[sys.grad[:, c, j] for j in range(3)] for c in range(4)]
     f = fence([[sum(xc[:, c, i] * g[c][j] for c in range(4)) for j in range(3)] for i in range(3)], live)
     p = _refine(f, r, par.polar, live)
     j = _det(f)
@@ -317,14 +398,14 @@ def local_targets(sys: System, par: Params, x_all, r, live=None):
     scale, j_bar = fence((jnp.clip(j_bar, 0.2, 5.0) ** (-par.gamma), j_bar), live)
     ok = j_bar > 0.2
     rr = quat_rows(p)  # a few products per entry from the fenced quaternion
-    ws, wv = sys.w_shear[:, None], sys.w_volume[:, None]
+    ws, wv = sys.w_shear, sys.w_volume
     q = [[ws * rr[a][b] + wv * jnp.where(ok, f[a][b] * scale, rr[a][b]) for b in range(3)] for a in range(3)]
     return q, j, p
 
 
 def project(x, hold, slack: float = 1.0, pin: bool = True):
     """The position constraints after a global solve, hold = (x^ (n_f, 3, N) skinned positions, pin (n_f, N)
-    in [0, 1], reach (n_f,) m, normal (n_f, 3, N) unit skinned normals, depth (n_f, N) m), in this order:
+    in [0, 1], reach (n_f, S) m, normal (n_f, 3, N) unit skinned normals, depth (n_f, N) m), in this order:
     inner-body contact d.n >= -depth / 2 for d = x - x^ (a node may sink at most half-way to the inner
     surface it hangs on: the bone / muscle under the fat); the strain limit |d| <= reach (about one tissue
     depth); the pin x <- x^ + (1 - pin) d (1 = kinematic this step: the node sits on a tet that the
@@ -336,7 +417,7 @@ def project(x, hold, slack: float = 1.0, pin: bool = True):
     dn = jnp.sum(d * normal, axis=1)
     d = d + normal * jnp.maximum(-0.5 * slack * depth - dn, 0.0)[:, None, :]
     norm = jnp.sqrt(jnp.sum(d * d, axis=1, keepdims=True))
-    d = d * jnp.minimum(1.0, slack * reach[:, None, None] / jnp.maximum(norm, 1e-12))
+    d = d * jnp.minimum(1.0, slack * reach[:, None] / jnp.maximum(norm, 1e-12))
     return target + d * (1.0 - weight[:, None, :]) if pin else target + d
 
 
@@ -351,8 +432,8 @@ def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r, hold=None):
     Returns (x+, v+, det F (T, N) at x+, rotations).
     """
     h = par.h
-    m = sys.mass[:, None, None]
-    w = (sys.w_shear + sys.w_volume)[:, None, None, None]
+    m = sys.mass[:, None]
+    w = (sys.w_shear + sys.w_volume)[:, None, None]
     # The kinematic nodes' part of (1 + beta / h) L x+ moves to the right-hand side; stiffness damping
     # adds beta L (x / h + vhat) over all nodes (vhat of a kinematic node is its own velocity).
     x_kin = jnp.concatenate([jnp.zeros_like(x), xk_new])
@@ -378,7 +459,7 @@ def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r, hold=None):
         rhs = b + force
         if par.limit and hold is not None:  # the limits' PD term: pull towards the projection of the iterate
             rhs = rhs + w_limit * project(xf, hold, pin=False)
-        x_hat = project(_solve(sys, rhs), hold, par.slack if par.limit and hold is not None else 1.0)
+        x_hat = project(_solve(sys, rhs, xf, par.cg), hold, par.slack if par.limit and hold is not None else 1.0)
         if rho <= 0:
             return x_hat, omega
         omega = jnp.where(k < par.delay, 1.0, jnp.where(k == par.delay, 2.0 / (2.0 - rho * rho),

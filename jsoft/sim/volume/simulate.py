@@ -38,7 +38,7 @@ from jsoft.body.regions import Regions, paint, population_stats
 from jsoft.errors import InputError, NumericalError
 from jsoft.sim.core import GRAVITY
 from jsoft.sim.simulator import Chunk, Done, Job, SimResult, chunks_of, collect, lead_in_affines
-from jsoft.sim.tissue import TissueParams, tissue
+from jsoft.sim.tissue import TissueParams, tissue, with_base_layer
 from jsoft.sim.volume import pd, tets
 
 
@@ -63,7 +63,10 @@ class VolumeConfig:
     volume ratio under pure skinning falls below crease + 0.3 are pulled towards their skinned place,
     fully at crease (0 = off);
     contact: the inner-body contact constraint of `pd.project` (off: an ablation); limit: contact and reach
-    also as PD energy terms of weight limit x m / h^2 (`pd.Params.limit`; 0 = clamps only).
+    also as PD energy terms of weight limit x m / h^2 (`pd.Params.limit`; 0 = clamps only); cg: the global
+    step by this many conjugate-gradient iterations on the sparse matrix (`pd.Params.cg`; 0 = dense inverse);
+    base_thickness (m), base_freq (Hz): the thin layer under the skin outside the painted regions and off
+    head, hands and feet (`tissue.with_base_layer`; 0 = the painted regions only).
     """
 
     layers: int = 1
@@ -90,6 +93,9 @@ class VolumeConfig:
     crease: float = 0.5
     contact: bool = True
     limit: float = 0.0
+    cg: int = 0
+    base_thickness: float = 0.0
+    base_freq: float = 10.0
 
     def replace(self, **kw) -> VolumeConfig:
         return dataclasses.replace(self, **kw)
@@ -97,7 +103,7 @@ class VolumeConfig:
     def params(self) -> pd.Params:
         return pd.Params(h=1.0 / (self.fps * self.substeps), iterations=self.iterations, alpha=self.mass_damping,
                          beta=self.stiffness_damping, gamma=self.gamma, chebyshev=self.chebyshev,
-                         polar=self.polar, average=self.average, limit=self.limit)
+                         polar=self.polar, average=self.average, limit=self.limit, cg=self.cg)
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -116,10 +122,10 @@ class Layout(NamedTuple):
 
 
 class Shape(NamedTuple):
-    """Per-shape arrays for the scan (jnp): sys (pd.System); rest (n, 3) rest nodes in solver order;
-    weights (n, K) skinning weights of each node; skin (V,) solver index of each skin node; skin_free (V,)
-    1 where the skin vertex is simulated, 0 where it is kinematic; reach (n_f,) the free nodes' displacement
-    limit, m (`VolumeConfig.reach`); inner (n_f,) the index among the kinematic nodes of the inner-surface
+    """Per-shape arrays for the scan (jnp), S = 1 or one shape per sequence (`stack`, as in pd.System):
+    sys (pd.System); rest (n, 3, S) rest nodes in solver order; weights (n, K) skinning weights of each
+    node; skin (V,) solver index of each skin node; skin_free (V,) 1 where the skin vertex is simulated, 0
+    where it is kinematic; reach (n_f, S) the free nodes' displacement limit, m (`VolumeConfig.reach`); inner (n_f,) the index among the kinematic nodes of the inner-surface
     node of each free node's vertex (the skinned normal and depth of the contact constraint)."""
 
     sys: pd.System
@@ -208,8 +214,18 @@ def shape_arrays(body, beta, params: TissueParams, lay: Layout, regions: Regions
     depth = flesh.thickness[flesh.vertex[lay.order[: int(lay.free.sum())]]]
     reach = config.reach * depth if config.reach > 0 else np.full(len(depth), 1e3)
     inner = inv[flesh.vertex[lay.order[: len(depth)]] + config.layers * body.num_vertices] - len(depth)
-    return Shape(sys, f32(flesh.nodes[lay.order]), f32(weights), jnp.asarray(inv[: body.num_vertices]),
-                 f32(lay.free[: body.num_vertices]), f32(reach), jnp.asarray(inner.astype(np.int32)))
+    return Shape(sys, f32(flesh.nodes[lay.order][..., None]), f32(weights), jnp.asarray(inv[: body.num_vertices]),
+                 f32(lay.free[: body.num_vertices]), f32(reach[:, None]), jnp.asarray(inner.astype(np.int32)))
+
+
+def stack(shapes: Sequence[Shape]) -> Shape:
+    """One Shape for a batch whose sequence j has shape shapes[j] (the same layout); a single distinct
+    shape stays unstacked (S = 1, the dense solve still applies)."""
+    if all(s is shapes[0] for s in shapes):
+        return shapes[0]
+    return shapes[0]._replace(sys=pd.stack([s.sys for s in shapes]),
+                              rest=jnp.concatenate([s.rest for s in shapes], -1),
+                              reach=jnp.concatenate([s.reach for s in shapes], -1))
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -259,8 +275,8 @@ def _blend(weights, G, t):
 
 
 def _apply(a, p):
-    """a (n, 3, 3, N) times rest points p (n, 3) -> (n, 3, N) (written out: an einsum is a batched dot)."""
-    return sum(a[:, :, j] * p[:, j, None, None] for j in range(3))
+    """a (n, 3, 3, N) times rest points p (n, 3, S) -> (n, 3, N) (written out: an einsum is a batched dot)."""
+    return sum(a[:, :, j] * p[:, j, None] for j in range(3))
 
 
 def _gravity_frame(shape: Shape, nf: int, G, g):
@@ -332,12 +348,13 @@ def _frame(cfg: VolumeConfig, shape: Shape, state: State, inputs):
     delta = delta * shape.skin_free[:, None, None]
     sys = shape.sys
     onehot = jax.nn.one_hot(sys.group, sys.group_volume.shape[0], dtype=jnp.float32).T  # (G, T)
-    vol_rest = jnp.maximum(sys.group_volume, 1e-30)[:, None]
+    vol_rest = jnp.maximum(sys.group_volume, 1e-30)
+
     def region(det):  # (G, N) region volumes
-        return jnp.einsum("gt,t,tk->gk", onehot, sys.volume, det)
+        return onehot @ (sys.volume * det)
 
     def change_of(vol, ref):  # (G, N) |V / V_ref - 1|
-        return jnp.where(sys.group_volume[:, None] > 0, jnp.abs(vol / jnp.maximum(ref, 1e-30) - 1.0), 0.0)
+        return jnp.where(sys.group_volume > 0, jnp.abs(vol / jnp.maximum(ref, 1e-30) - 1.0), 0.0)
 
     v_sim, v_skin = region(j), region(j_hat)
 
@@ -396,7 +413,8 @@ def _start(cfg: VolumeConfig, shape: Shape, G0, t0, G1, t1, length) -> State:
 
 
 class VolumeSimulator:
-    """Batches of sequences on one body; sequences of one shape share one prefactored global matrix.
+    """Batches of sequences on one body: with the sparse solve (config.cg) a batch mixes shapes, with the
+    dense inverse the sequences of one shape share one prefactored global matrix.
 
         sim = VolumeSimulator(body, VolumeConfig(), batch=8)
         for event in sim.stream(jobs): ...     # jsoft.sim.simulator Chunk / Done events, as the surface model
@@ -428,7 +446,10 @@ class VolumeSimulator:
         self._shapes: dict[bytes, Shape] = {}
 
     def tissue(self, beta) -> TissueParams:
-        return tissue(self.body, beta, self.regions, stats=self._stats)[0]
+        params, info = tissue(self.body, beta, self.regions, stats=self._stats)
+        if self.config.base_thickness <= 0:
+            return params
+        return with_base_layer(self.body, params, info.phi, self.config.base_thickness, self.config.base_freq)
 
     def shape(self, beta, params: TissueParams | None = None, name: str | None = None) -> Shape:
         """The solver arrays of shape beta (cached per beta when params is None)."""
@@ -443,7 +464,9 @@ class VolumeSimulator:
         return out
 
     def stream(self, jobs: Sequence[Job], keep_going: bool = False) -> Iterator[Chunk | Done]:
-        """Simulate `jobs`, batched per shape (and tissue parameters), longest first.
+        """Simulate `jobs` in batches, longest first: batches mix shapes (each sequence its own solver arrays)
+        with the sparse solve (config.cg), with the dense inverse they hold one shape (and tissue
+        parameters) each.
 
         A blow-up raises NumericalError naming the sequence and frame; with keep_going it ends only that
         sequence: its Done comes at once with stats {"error": message, "frame": f} (chunks already sent
@@ -451,7 +474,7 @@ class VolumeSimulator:
         groups: dict[tuple, list[int]] = {}
         for i, job in enumerate(jobs):
             key = (np.asarray(job.beta, np.float64).tobytes(), id(job.params) if job.params is not None else None)
-            groups.setdefault(key, []).append(i)
+            groups.setdefault(() if self.config.cg else key, []).append(i)
         for ids in groups.values():
             ids = sorted(ids, key=lambda i: -len(jobs[i].theta))
             for s in range(0, len(ids), self.batch):
@@ -459,8 +482,8 @@ class VolumeSimulator:
 
     def _run_batch(self, items, keep_going: bool = False):
         cfg, c = self.config, self.config.chunk
-        job0 = items[0][1]
-        shape = self.shape(job0.beta, job0.params, job0.name)
+        shapes = [self.shape(job.beta, job.params, job.name) for _, job in items]
+        shape = stack(shapes + [shapes[0]] * (self.batch - len(items)))
         motions = []
         for _, job in items:
             theta, trans = np.asarray(job.theta, np.float64), np.asarray(job.trans, np.float64)
@@ -502,7 +525,7 @@ class VolumeSimulator:
         vol, skin_vol = np.asarray(state.volume_change), np.asarray(state.skin_volume_change)
         excess = np.asarray(state.excess_volume_change)
         names = self.regions.names
-        groups = [g for g in range(len(names)) if float(np.asarray(shape.sys.group_volume)[g]) > 0]
+        groups = [g for g in range(len(names)) if float(np.asarray(shape.sys.group_volume)[g].min()) > 0]
         for j, (job_id, _) in enumerate(items):
             if j in failed:
                 continue
