@@ -5,6 +5,7 @@ round trip, strain-limit activity, the Dyna-style linearity index) and runs the 
 of `jsoft.sim.checks` (free decay, stop decay, fat sweep, substep convergence, Galilean invariance);
 every number is judged against `TARGETS`, the simulator's validation targets (docs/measurements/sim.md).
 It writes data/validation.json, figures/data_validation.png and renders/data_heavy_thin.png.
+Data made by the volume engine is validated by `experiments.volume_validation` (fem.md's targets).
 """
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments.validation_common import RUN_CLIPS, WALK_CLIPS, judge, motion_category, within  # noqa: F401
 from jsoft.body import regions as R
 from jsoft.data import names as seqnames
 from jsoft.sim.checks import (
@@ -51,38 +53,31 @@ TARGETS = {
 
 def check(name: str, value) -> bool:
     """Whether `value` lies inside the target `name` of TARGETS."""
-    lo, hi = TARGETS[name]
-    v = float(value)
-    return bool(np.isfinite(v) and (lo is None or v >= lo) and (hi is None or v <= hi))
+    return within(TARGETS[name], value)
 
 
 def judged(name: str, value) -> dict:
     """{"value", "target", "ok"} for a report."""
-    lo, hi = TARGETS[name]
-    return {"value": float(value), "target": [lo, hi], "ok": check(name, value)}
-
-
-# Categories of the shipped CMU clips (their descriptions in jsoft/motion/clips/README.md).
-WALK_CLIPS = ("02_01", "02_02", "07_01", "07_04", "07_12", "09_12")
-RUN_CLIPS = ("02_03", "09_01", "09_02", "09_05", "09_06", "09_09", "09_10", "09_11")
-
-
-def motion_category(sequence: str) -> str:
-    """'walk', 'run' or 'other' for a sequence name '<subject>_<clip>[-mirror]'."""
-    clip = seqnames.clip_of(seqnames.motion_of(sequence))
-    return "walk" if clip in WALK_CLIPS else "run" if clip in RUN_CLIPS else "other"
+    return judge(TARGETS[name], value)
 
 
 def validate_dataset(run_dir, body, splits: dict, config=None, out_dir=None, plots: bool = True,
-                     progress=print, model: str = "membrane") -> dict:
+                     progress=print, model: str = "membrane", budget=None) -> dict:
     """Check a simulated dataset (data/ of a run folder) and the simulator against `TARGETS`.
 
     Writes data/validation.json (everything measured, each target with its value and ok flag) and
     figures/data_*.png; returns the compact summary for metrics.json (fat_ratio, linearity_residual,
-    magnitudes, frequencies, decay times, ...). config: the SimConfig the data was made with. model: the
-    engine that made it; the controlled simulations (section 2) drive the membrane model, so for
-    "volume" only the dataset itself is checked (its own targets: docs/measurements/volume.md).
+    magnitudes, frequencies, decay times, ...). config: the SimConfig (VolumeConfig) the data was made
+    with. model: the engine that made it; "volume" data is checked against fem.md's targets by
+    `experiments.volume_validation.validate_volume` (budget: its `Budget` of probe lengths and steps).
     """
+    if model == "volume":
+        from experiments.volume_validation import Budget, validate_volume
+
+        return validate_volume(run_dir, body, splits, config, out_dir=out_dir, plots=plots, progress=progress,
+                               budget=budget or Budget())
+    if model != "membrane":
+        raise ValueError(f"unknown soft-tissue engine {model!r} (expected membrane or volume)")
     import jax
 
     from jsoft.body.lbs import skin
@@ -210,8 +205,6 @@ def validate_dataset(run_dir, body, splits: dict, config=None, out_dir=None, plo
 
     # -- 2. controlled simulations on the mean shape and a fat sweep ---------------------------------
     ctl = report["controlled"]
-    if model != "membrane":
-        return _dataset_only(report, out_dir, model, lin_mean, lin_free)
     progress("validate: controlled simulations (free decay, stop decay, fat sweep, substeps)")
     decay = free_decay_by_region(sim)
     ctl["free_decay"] = decay
@@ -248,21 +241,6 @@ def validate_dataset(run_dir, body, splits: dict, config=None, out_dir=None, plo
                "targets_ok": {k: v["ok"] for k, v in tgt.items()}, "all_ok": report["all_ok"]}
     for k, v in tgt.items():
         summary[k] = v["value"]
-    return summary
-
-
-def _dataset_only(report: dict, out_dir: Path, model: str, lin_mean: float, lin_free: float) -> dict:
-    """validation.json and the summary when the controlled (membrane) simulations do not apply."""
-    from jsoft.files import write_json
-
-    tgt = report["targets"]
-    report["controlled"] = {"skipped": f"the controlled simulations drive the membrane model; the data is {model}'s"}
-    report["all_ok"] = all(v["ok"] for v in tgt.values())
-    out_dir.mkdir(parents=True, exist_ok=True)
-    write_json(out_dir / "validation.json", report)
-    summary = {"fat_ratio": None, "linearity_residual": lin_mean, "linearity_residual_free_running": lin_free,
-               "targets_ok": {k: v["ok"] for k, v in tgt.items()}, "all_ok": report["all_ok"]}
-    summary.update({k: v["value"] for k, v in tgt.items()})
     return summary
 
 

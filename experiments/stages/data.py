@@ -270,8 +270,8 @@ def run(args: argparse.Namespace) -> int:
         from experiments.data_validation import validate_dataset  # the simulator's own dataset report
 
         with Timer() as t_val:
-            summary["validation"] = validate_dataset(run_dir, body, splits, config=config if model == "membrane" else None,
-                                                     model=model)
+            # config: the engine's own (SimConfig or VolumeConfig); volume data gets fem.md's targets
+            summary["validation"] = validate_dataset(run_dir, body, splits, config=config, model=model)
         summary["validate_s"] = t_val.s
         fat = summary["validation"]["fat_ratio"]
         print(f"data: validation in {t_val.s:.0f} s -> {out / 'validation.json'}; "
