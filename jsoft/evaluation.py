@@ -175,11 +175,14 @@ def selection_score(run, body, model, names) -> float | None:
     return weighted_mean(s["values"]["model"]["mean_mm"], s["frames"])
 
 
-def speed_curves(run, body, models: dict, names, beta1, frames: int, batch: int = 8, seed: int = 0) -> dict:
+def speed_curves(run, body, models: dict, names, beta1, frames: int, batch: int = 8, seed: int = 0,
+                 simulator=None) -> dict:
     """Mean vertex speed (mm/s) of the offsets vs beta[1] (other betas 0), per model and for the simulator.
 
     models {name: [predict per seed]}. The simulator's own truth comes from simulating each test motion on
-    each shape: all (shape, motion) pairs run as one batched, once-compiled simulation. Returns {"beta1",
+    each shape: all (shape, motion) pairs run as one batched, once-compiled simulation. simulator: a
+    callable betas -> the engine that made the run's data (anything with `stream(jobs)`); default the
+    surface model with its default settings. Returns {"beta1",
     name: [mean per beta1], "ci95": {name: [[lo, hi] per beta1]}}: means over seeds and sequences, 95 %
     bootstrap intervals over both (`jsoft.stats`; the truth's over sequences).
     """
@@ -201,7 +204,8 @@ def speed_curves(run, body, models: dict, names, beta1, frames: int, batch: int 
             keys.append((i, name, beta))
     truth = {}
     chunks: dict[int, list] = {}
-    for ev in Simulator(body, SimConfig(), batch=batch).stream(jobs):
+    engine = simulator([k[2] for k in keys]) if simulator else Simulator(body, SimConfig(), batch=batch)
+    for ev in engine.stream(jobs):
         if hasattr(ev, "offsets"):
             chunks.setdefault(ev.job, []).append(ev)
         else:

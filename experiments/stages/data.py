@@ -97,6 +97,20 @@ def volume_config(cfg: dict):
     return VolumeConfig(fps=FPS, burn_in=cfg["data"]["burn_in"]).replace(**vol)
 
 
+def simulator(cfg: dict, body, betas, regions=None, devices=None):
+    """The run's soft-tissue engine (`sim.model`) with the data stage's settings, for sequences of the
+    shapes `betas` (the volume engine makes its tet layout valid for all of them)."""
+    from jsoft.sim import SimConfig, Simulator
+
+    d = cfg["data"]
+    if cfg["sim"]["model"] == "volume":
+        from jsoft.sim.volume import VolumeSimulator
+
+        return VolumeSimulator(body, volume_config(cfg), batch=d["batch"], regions=regions, betas=betas)
+    config = SimConfig(substeps=d["substeps"], burn_in=d["burn_in"], fps=FPS)
+    return Simulator(body, config, batch=d["batch"], regions=regions, devices=devices)
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from experiments.common import add_stage_arguments
 
@@ -298,7 +312,7 @@ def _simulate(args, cfg, run_dir, body, files, subjects, splits, names, config, 
     from jsoft.errors import NumericalError
     from jsoft.files import read_npz, save_npz, write_text
     from jsoft.progress import progress_bar
-    from jsoft.sim import Chunk, Job, Simulator
+    from jsoft.sim import Chunk, Job
 
     d = cfg["data"]
     out = run_dir / "data"
@@ -324,14 +338,10 @@ def _simulate(args, cfg, run_dir, body, files, subjects, splits, names, config, 
     pending: dict[int, list] = {}
     stats_all, failed = {}, {}
     offset_sum, offset_count = 0.0, 0  # |Delta| summed over every vertex-frame of the written truth, m
-    if model == "volume":  # one device; a blow-up ends only its own sequence
-        from jsoft.sim.volume import VolumeSimulator
-
-        # Every planned shape, not only this call's: the same layout in every process and on a resume.
-        events = VolumeSimulator(body, config, batch=d["batch"], regions=regions,
-                                 betas=list(subjects.values())).stream(jobs, keep_going=True)
-    else:
-        events = Simulator(body, config, batch=d["batch"], regions=regions, devices=devices).stream(jobs)
+    # Every planned shape, not only this call's: the same volume layout in every process and on a resume.
+    engine = simulator(cfg, body, list(subjects.values()), regions, devices)
+    # The volume engine runs on one device, and a blow-up ends only its own sequence.
+    events = engine.stream(jobs, keep_going=True) if model == "volume" else engine.stream(jobs)
     bar = progress_bar(frames_total, "simulate", unit="frame")
     with Timer() as t_sim:
         for ev in events:

@@ -392,6 +392,7 @@ def run(args: argparse.Namespace) -> int:
     import platform
 
     from experiments.common import Timer, load_body, read_metrics, require, seed_dir, setup, train_rows, update_metrics
+    from experiments.stages import data as data_stage
     from jsoft import api, distributed
     from jsoft.data import names
     from jsoft.data.store import read_splits
@@ -450,7 +451,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"eval: speed vs beta[1] ({len(e['beta1'])} shapes x {len(speed_names)} sequences simulated)", flush=True)
     with Timer() as t:
         curves = speed_curves(run_dir, body, {k: v for k, v in models.items() if k != "zero"}, speed_names,
-                              e["beta1"], e["speed_frames"], seed=cfg["seed"])
+                              e["beta1"], e["speed_frames"], seed=cfg["seed"],
+                              simulator=lambda betas: data_stage.simulator(cfg, body, betas))
     timings["speed_s"] = t.s
     full, _ = api.load(run_dir / "model.msgpack")
     print("eval: runtime profile", flush=True)
