@@ -315,3 +315,31 @@ def curve_of(history: dict, floor: float | None) -> dict:
     val = history.get("val", [])
     return {"step": [v["step"] for v in val], "train_mm": [v["train_mm"] for v in val],
             "validation_mm": [v["validation_mm"] for v in val], "floor_mm": floor}
+
+
+# ---------------------------------------------------------------------------------------------------
+# The soft-tissue engine of a run (the data stage's, and the eval stage's truth for new shapes)
+
+SIM_FPS = 60.0  # the simulated data's frame rate
+
+
+def volume_config(cfg: dict):
+    """The VolumeConfig of a run: its defaults, the data section's fps and burn-in, then `sim.volume`."""
+    from jsoft.sim.volume import VolumeConfig
+
+    vol = {k: (float(v) if isinstance(getattr(VolumeConfig, k), float) else v) for k, v in cfg["sim"]["volume"].items()}
+    return VolumeConfig(fps=SIM_FPS, burn_in=cfg["data"]["burn_in"]).replace(**vol)
+
+
+def simulator(cfg: dict, body, betas, regions=None, devices=None):
+    """The run's soft-tissue engine (`sim.model`) with the data stage's settings, for sequences of the
+    shapes `betas` (the volume engine makes its tet layout valid for all of them)."""
+    from jsoft.sim import SimConfig, Simulator
+
+    d = cfg["data"]
+    if cfg["sim"]["model"] == "volume":
+        from jsoft.sim.volume import VolumeSimulator
+
+        return VolumeSimulator(body, volume_config(cfg), batch=d["batch"], regions=regions, betas=betas)
+    config = SimConfig(substeps=d["substeps"], burn_in=d["burn_in"], fps=SIM_FPS)
+    return Simulator(body, config, batch=d["batch"], regions=regions, devices=devices)

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments.common import SIM_FPS, simulator, volume_config  # noqa: F401 (volume_config: the stage's API)
+
 DEFAULTS = {
     "data": {
         # Subjects: beta[0] ~ stature (short bodies look female, tall ones male), beta[1] ~ fat (negative =
@@ -46,7 +48,7 @@ DEFAULTS = {
         "volume": {},
     },
 }
-FPS = 60.0
+FPS = SIM_FPS
 MODELS = ("membrane", "volume")
 # Per-sequence simulator statistics stored beside each truth file, per engine.
 TRUTH_STATS = {"membrane": ("strain_limit_fraction", "contact_fraction"),
@@ -87,28 +89,6 @@ def _check_sim(sim: dict) -> str | None:
         if not ok:
             return f"'sim.volume.{key}' = {value!r} (expected a {type(default).__name__} like {default!r})"
     return None
-
-
-def volume_config(cfg: dict):
-    """The VolumeConfig of a run: its defaults, the data section's fps and burn-in, then `sim.volume`."""
-    from jsoft.sim.volume import VolumeConfig
-
-    vol = {k: (float(v) if isinstance(getattr(VolumeConfig, k), float) else v) for k, v in cfg["sim"]["volume"].items()}
-    return VolumeConfig(fps=FPS, burn_in=cfg["data"]["burn_in"]).replace(**vol)
-
-
-def simulator(cfg: dict, body, betas, regions=None, devices=None):
-    """The run's soft-tissue engine (`sim.model`) with the data stage's settings, for sequences of the
-    shapes `betas` (the volume engine makes its tet layout valid for all of them)."""
-    from jsoft.sim import SimConfig, Simulator
-
-    d = cfg["data"]
-    if cfg["sim"]["model"] == "volume":
-        from jsoft.sim.volume import VolumeSimulator
-
-        return VolumeSimulator(body, volume_config(cfg), batch=d["batch"], regions=regions, betas=betas)
-    config = SimConfig(substeps=d["substeps"], burn_in=d["burn_in"], fps=FPS)
-    return Simulator(body, config, batch=d["batch"], regions=regions, devices=devices)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -391,8 +391,8 @@ def run(args: argparse.Namespace) -> int:
     import os
     import platform
 
-    from experiments.common import Timer, load_body, read_metrics, require, seed_dir, setup, train_rows, update_metrics
-    from experiments.stages import data as data_stage
+    from experiments.common import (Timer, load_body, read_metrics, require, seed_dir, setup, simulator, train_rows,
+                                    update_metrics)
     from jsoft import api, distributed
     from jsoft.data import names
     from jsoft.data.store import read_splits
@@ -452,7 +452,7 @@ def run(args: argparse.Namespace) -> int:
     with Timer() as t:
         curves = speed_curves(run_dir, body, {k: v for k, v in models.items() if k != "zero"}, speed_names,
                               e["beta1"], e["speed_frames"], seed=cfg["seed"],
-                              simulator=lambda betas: data_stage.simulator(cfg, body, betas))
+                              simulator=lambda betas: simulator(cfg, body, betas))
     timings["speed_s"] = t.s
     full, _ = api.load(run_dir / "model.msgpack")
     print("eval: runtime profile", flush=True)
