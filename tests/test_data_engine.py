@@ -31,20 +31,28 @@ def smooth_sequence(t: int, seed: int, jump_at: int | None = None) -> dict:
     return arr
 
 
-def test_volume_engine_writes_the_dataset_and_a_blow_up_ends_only_its_sequence(tmp_path, capsys):
+def volume_run_config(tmp_path, frames: int, batch: int, train_beta1: float, volume: dict, jump: bool = False):
+    """A tiny volume-engine run config on synthetic AMASS clips (calm_a, calm_b, and `jump` whose root
+    teleports 2 m halfway): one train and one test body; returns the config's path."""
     mocap = tmp_path / "amass" / "S1"
     mocap.mkdir(parents=True)
     for i, name in enumerate(["calm_a", "calm_b"]):
-        np.savez(mocap / f"{name}_poses.npz", **smooth_sequence(24, i))
-    np.savez(mocap / "jump_poses.npz", **smooth_sequence(24, 2, jump_at=12))
+        np.savez(mocap / f"{name}_poses.npz", **smooth_sequence(frames, i))
+    if jump:
+        np.savez(mocap / "jump_poses.npz", **smooth_sequence(frames, 2, jump_at=frames // 2))
     config = tmp_path / "volume.yaml"
     config.write_text(yaml.safe_dump({
         "name": "volume", "seed": 0, "body": "default",
-        "data": {"mocap": str(tmp_path / "amass"), "train_subjects": [[0.0, -1.0]], "test_subjects": [[0.5, 0.5]],
+        "data": {"mocap": str(tmp_path / "amass"), "train_subjects": [[0.0, train_beta1]], "test_subjects": [[0.5, 0.5]],
                  "validation_subjects": [], "validation_motions": 0, "mirrors": False, "held_out_motions": [],
                  "test_body_train_motions": 1, "test_body_new_motions": 0, "new_motion_subjects": 1,
-                 "max_frames": 24, "burn_in": 10, "batch": 4, "renders": 1},
-        "sim": {"model": "volume", "volume": {"chunk": 34}}}))
+                 "max_frames": frames, "burn_in": 10, "batch": batch, "renders": 1},
+        "sim": {"model": "volume", "volume": volume}}))
+    return config
+
+
+def test_volume_engine_writes_the_dataset_and_a_blow_up_ends_only_its_sequence(tmp_path, capsys):
+    config = volume_run_config(tmp_path, 24, 4, -1.0, {"chunk": 34}, jump=True)
     run = tmp_path / "run"
     assert main(["data", "--config", str(config), "--out", str(run)]) == 0
     log = capsys.readouterr().out

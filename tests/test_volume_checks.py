@@ -4,7 +4,6 @@ import json
 
 import numpy as np
 import pytest
-import yaml
 
 from experiments.data_validation import validate_dataset
 from experiments.run import main
@@ -17,7 +16,7 @@ from jsoft.sim.nonlinearity import Offsets, subspace_errors, supported_sizes
 from jsoft.sim.signals import ar2_residual_fast
 from jsoft.sim.volume import VolumeConfig, VolumeSimulator
 from jsoft.sim.volume.checks import contact_depths, gravity_sag, penetration_depth
-from test_data_engine import smooth_sequence
+from test_data_engine import volume_run_config
 
 
 @pytest.mark.parametrize("row", sorted(VOLUME_TARGETS))
@@ -139,18 +138,7 @@ def test_bending_forward_sags_along_the_rest_space_load():
 
 
 def test_volume_branch_of_validate_dataset_judges_every_target(tmp_path):
-    mocap = tmp_path / "amass" / "S1"
-    mocap.mkdir(parents=True)
-    for i, name in enumerate(["calm_a", "calm_b"]):
-        np.savez(mocap / f"{name}_poses.npz", **smooth_sequence(30, i))
-    config = tmp_path / "volume.yaml"
-    config.write_text(yaml.safe_dump({
-        "name": "volume", "seed": 0, "body": "default",
-        "data": {"mocap": str(tmp_path / "amass"), "train_subjects": [[0.0, -0.5]], "test_subjects": [[0.5, 0.5]],
-                 "validation_subjects": [], "validation_motions": 0, "mirrors": False, "held_out_motions": [],
-                 "test_body_train_motions": 1, "test_body_new_motions": 0, "new_motion_subjects": 1,
-                 "max_frames": 30, "burn_in": 10, "batch": 1, "renders": 1},
-        "sim": {"model": "volume", "volume": {"chunk": 20, "iterations": 3}}}))
+    config = volume_run_config(tmp_path, 30, 1, -0.5, {"chunk": 20, "iterations": 3})
     run = tmp_path / "run"
     assert main(["data", "--config", str(config), "--out", str(run)]) == 0
     from experiments.config import load_config

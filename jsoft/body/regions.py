@@ -123,7 +123,8 @@ class _Landmarks(NamedTuple):
     head_top: float
 
 
-def _part_weights(body, parts) -> np.ndarray:
+def part_weights(body, parts) -> np.ndarray:
+    """(V, P) each vertex's skinning weight summed per canonical part (PARTS order); parts (K,) per joint."""
     w = np.asarray(body.weights, np.float64)
     onehot = np.zeros((len(parts), len(PARTS)))
     for j, p in enumerate(parts):
@@ -208,7 +209,7 @@ def paint(body, beta=None, passes: int = 6) -> Regions:
     verts = hostmath.shaped(body, beta)
     joints = hostmath.joints(body, beta)
     normals = hostmath.vertex_normals(verts, body.faces)
-    pw = _part_weights(body, parts)
+    pw = part_weights(body, parts)
     lm = _landmarks(body, verts, joints, parts, pw)
     dom = np.array(PARTS)[np.argmax(pw, axis=1)]
     torso_w = pw[:, [PARTS.index(p) for p in TORSO_PARTS]].sum(1)

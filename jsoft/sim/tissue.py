@@ -25,6 +25,7 @@ from jsoft.body.regions import (
     fat_proxy,
     joint_parts,
     paint,
+    part_weights,
     population_stats,
 )
 
@@ -141,9 +142,7 @@ def with_base_layer(body, params: TissueParams, phi: float, thickness: float, fr
     Vertices skinned mostly (> 0.5) to a `bare` part (rig parts of `jsoft.body.regions`) keep the painting:
     the skin there lies on bone. Real flesh moves everywhere (real 4D data: every vertex), the painted
     regions alone leave two thirds of the body kinematic."""
-    parts = joint_parts(body.joint_names)
-    onehot = np.array([[p == q for q in PARTS] for p in parts], np.float64)  # (K, P)
-    part_w = np.asarray(body.weights, np.float64) @ onehot  # (V, P)
+    part_w = part_weights(body, joint_parts(body.joint_names))  # (V, P)
     on_bone = part_w[:, [PARTS.index(p) for p in bare]].sum(1) > 0.5
     h = thickness * float(np.clip(1.0 + fat * phi, *THICKNESS_FACTOR_RANGE))
     add = ~on_bone & (np.asarray(params.thickness) < h)

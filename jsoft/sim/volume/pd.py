@@ -123,14 +123,14 @@ def build_system(rest_nodes, tets, num_free: int, mu, lam, density: float, param
     if (node_mass[:num_free] <= 0).any():
         raise ValueError("a free node belongs to no tet")
     h = params.h
-    lap = laplacian(tets, grad, w_s + w_v, n)[:num_free, :num_free].toarray()
-    k = (1.0 + params.beta / h) * lap
-    k[np.diag_indices(num_free)] += node_mass[:num_free] * (1.0 + params.alpha * h + params.limit) / h ** 2
-    if params.cg or not num_free:
+    lap = laplacian(tets, grad, w_s + w_v, n)[:num_free, :num_free]
+    k = ((1.0 + params.beta / h) * lap
+         + scipy.sparse.diags(node_mass[:num_free] * (1.0 + params.alpha * h + params.limit) / h ** 2)).tocsr()
+    if params.cg or not num_free:  # the sparse solve needs no dense matrix
         k_inv = np.zeros((0, 0))
     else:
-        k_inv = scipy.linalg.cho_solve(scipy.linalg.cho_factor(k), np.eye(num_free))
-    diag, nbr, off = sparse_rows(scipy.sparse.csr_matrix(k), tets, num_free)
+        k_inv = scipy.linalg.cho_solve(scipy.linalg.cho_factor(k.toarray()), np.eye(num_free))
+    diag, nbr, off = sparse_rows(k, tets, num_free)
     flat = tets.ravel()
     corner_table = incidence(flat, n)  # positions in flat, padded with 4T
     node_tets = np.where(corner_table < len(flat), corner_table // 4, len(tets)).astype(np.int32)
