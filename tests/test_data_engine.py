@@ -81,8 +81,8 @@ def test_volume_engine_writes_the_dataset_and_a_blow_up_ends_only_its_sequence(t
     np.testing.assert_allclose(data["truth_offset_mm"], 1000.0 * total / count, rtol=1e-2)  # float16 truth
 
 
-def test_sim_section_is_checked_and_defaults_to_the_membrane():
-    assert load_config(None)["sim"] == {"model": "membrane", "volume": {}}
+def test_sim_section_is_checked_and_defaults_to_the_volume_model():
+    assert load_config(None)["sim"] == {"model": "volume", "volume": {}}
     assert load_config("experiments/configs/quick.yaml")["sim"]["model"] == "membrane"
     with pytest.raises(ConfigError, match="'sim.model' = 'fem'.*membrane, volume"):
         load_config(None, {"sim": {"model": "fem"}})

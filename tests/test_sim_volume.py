@@ -128,6 +128,39 @@ def test_stretched_tet_returns_to_rest():
     assert np.abs(v).max() < 1e-3
 
 
+def test_bdf2_is_closer_to_the_fine_solution_and_converges_faster_than_implicit_euler():
+    """A stretched soft block on a fixed base rings down. Against a fine BDF2 reference (h = 1/960 s) BDF2's
+    error is below implicit Euler's and falls faster per halved step (measured: IE 1.7x, BDF2 2.3x per
+    halving at 1/60 -> 1/120; the PD fixed point, not the integrator, keeps both from their asymptotic
+    orders at these steps)."""
+    nodes, t, nv = block(layers=2, n=2)
+    free = np.arange(len(nodes)) < 2 * nv  # the bottom layer holds it
+    order = np.concatenate([np.flatnonzero(free), np.flatnonzero(~free)])
+    inv = np.argsort(order)
+    x0 = nodes[order] * np.array([1.15, 1.0, 0.9])
+    xk = nodes[order][free.sum():]
+
+    def path(h, bdf2, frames=20, fps=60.0):  # positions at every 1 / fps s
+        sys, par = system(nodes[order], inv[t], int(free.sum()), mu=60.0, h=h, alpha=2.0, iterations=30, bdf2=bdf2)
+        x = jnp.asarray(x0[: free.sum(), :, None], jnp.float32)
+        k = jnp.asarray(xk[..., None], jnp.float32)
+        v, zero, past = jnp.zeros_like(x), jnp.zeros_like(x), None
+        r = pd.start_rotation(pd.deformation(jnp.concatenate([x, k])[sys.tets], sys.grad))
+        out = []
+        for i in range(frames * round(1 / (fps * h))):
+            x_new, v_new, _, r = step(sys, par, x, v, k, k, zero, zero, r, None, past)
+            past, x, v = (x, v), x_new, v_new
+            if (i + 1) % round(1 / (fps * h)) == 0:
+                out.append(np.asarray(x[..., 0], np.float64))
+        return np.stack(out)
+
+    ref = path(1 / 960, True)
+    assert np.sqrt(np.mean((ref - ref.mean(0)) ** 2)) > 2e-3  # it rings: millimetres
+    err = {(h, b): float(np.sqrt(np.mean((path(h, b) - ref) ** 2))) for h in (1 / 60, 1 / 120) for b in (False, True)}
+    assert err[1 / 60, True] < 0.75 * err[1 / 60, False] and err[1 / 120, True] < 0.6 * err[1 / 120, False]
+    assert err[1 / 60, True] / err[1 / 120, True] > err[1 / 60, False] / err[1 / 120, False] + 0.3
+
+
 def test_squash_keeps_volume_at_poisson_049():
     """Top face pressed down 10 % with the bottom fixed: near-incompressible flesh bulges sideways."""
     nodes, t, nv = block(layers=3, n=3)

@@ -15,6 +15,8 @@ data:
   new_motion_subjects: 1
   batch: 4
   renders: 2
+sim:
+  model: membrane  # the surface model: the cheap engine for a smoke test
 fit:
   noise_sequences: 1
 ae:

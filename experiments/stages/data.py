@@ -35,14 +35,13 @@ DEFAULTS = {
         "max_frames": 480,  # frames per sequence at 60 fps (clips are cut to this length)
         "burn_in": 30,  # lead-in frames the simulator adds before frame 0 and drops (no clip frame is lost)
         "substeps": 6,
-        "batch": 8,  # sequences simulated together
+        "batch": 16,  # sequences simulated together (the volume engine: 1.27x per frame over 8, measured)
         "renders": 3,  # frames rendered for the heaviest and the thinnest subject
     },
     "sim": {
         # The soft-tissue engine: "membrane" (jsoft.sim, the surface model; data.substeps applies) or
-        # "volume" (jsoft.sim.volume, tetrahedral flesh; docs/measurements/volume.md). The default stays
-        # "membrane" while the volume engine misses its speed target (a default run would not fit its budget).
-        "model": "membrane",
+        # "volume" (jsoft.sim.volume, tetrahedral flesh; docs/measurements/volume.md), the default.
+        "model": "volume",
         # VolumeConfig fields to override for the volume engine, e.g. {substeps: 4, iterations: 20}
         # (fps and burn_in come from the data section).
         "volume": {},

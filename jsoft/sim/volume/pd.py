@@ -46,7 +46,10 @@ class Params(NamedTuple):
     cg: the global step by this many Jacobi-preconditioned conjugate-gradient iterations on the sparse
     matrix, warm-started from the current iterate (0 = the dense inverse). The matrix is dominated by its
     mass term M / h^2, so its inverse decays ~6x per mesh hop and a few iterations suffice; their cost
-    grows with the free nodes, the dense inverse's with their square."""
+    grows with the free nodes, the dense inverse's with their square. bdf2: the second-order backward
+    differentiation formula instead of implicit Euler (`step`); its numerical damping is third order in
+    h instead of first, so the jiggle depends far less on the step (implicit Euler damps a 5 Hz mode at
+    h = 1/60 s with zeta ~0.26 of its own, more than the Rayleigh term)."""
 
     h: float
     iterations: int = 10
@@ -60,6 +63,12 @@ class Params(NamedTuple):
     limit: float = 0.0
     slack: float = 1.5
     cg: int = 0
+    bdf2: bool = False
+
+    @property
+    def h_solve(self) -> float:
+        """The step length of the minimisation: h for implicit Euler, 2 h / 3 for BDF2."""
+        return self.h * (2.0 / 3.0 if self.bdf2 else 1.0)
 
 
 class System(NamedTuple):
@@ -122,7 +131,7 @@ def build_system(rest_nodes, tets, num_free: int, mu, lam, density: float, param
     node_mass = np.bincount(tets.ravel(), np.repeat(density * vol / 4.0, 4), minlength=n)
     if (node_mass[:num_free] <= 0).any():
         raise ValueError("a free node belongs to no tet")
-    h = params.h
+    h = params.h_solve
     lap = laplacian(tets, grad, w_s + w_v, n)[:num_free, :num_free]
     k = ((1.0 + params.beta / h) * lap
          + scipy.sparse.diags(node_mass[:num_free] * (1.0 + params.alpha * h + params.limit) / h ** 2)).tocsr()
@@ -421,17 +430,24 @@ def project(x, hold, slack: float = 1.0, pin: bool = True):
     return target + d * (1.0 - weight[:, None, :]) if pin else target + d
 
 
-def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r, hold=None):
+def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r, hold=None, past=None):
     """One implicit-Euler step of every sequence.
 
     x, v (n_f, 3, N) free positions / velocities; xk, xk_new (n_k, 3, N) kinematic positions at the start
     and end of the step; vhat (n_f, 3, N) skinned velocity of the free nodes (the damping's reference);
     a_ext (n_f, 3, N) external acceleration (gravity); r (T, 4, N) the tets' rotations (unit quaternions,
     the warm start);
-    hold: None or the position constraints of `project`, applied after every global solve.
+    hold: None or the position constraints of `project`, applied after every global solve; past: with
+    par.bdf2, the previous step's (x, v) (None: a history at constant velocity, x - h v and v).
     Returns (x+, v+, det F (T, N) at x+, rotations).
+
+    BDF2 is the same minimisation with x, v replaced by (4 x - x_old) / 3, (4 v - v_old) / 3 and h by
+    2 h / 3 (then v+ = (x+ - (4 x - x_old) / 3) / (2 h / 3)), so the constant matrix is built for 2 h / 3.
     """
-    h = par.h
+    h = par.h_solve
+    if par.bdf2:
+        x_old, v_old = (x - par.h * v, v) if past is None else past
+        x, v = (4.0 * x - x_old) / 3.0, (4.0 * v - v_old) / 3.0
     m = sys.mass[:, None]
     w = (sys.w_shear + sys.w_volume)[:, None, None]
     # The kinematic nodes' part of (1 + beta / h) L x+ moves to the right-hand side; stiffness damping

@@ -51,8 +51,10 @@ class VolumeConfig:
     min_thickness: the flesh under stiff skin, m (kinematic there, but the tets keep the layer closed);
     fold: thickness <= fold x the local convex curvature radius; repair: at most this fraction of the soft
     vertices may be made kinematic because a tet under them is inverted or flat at rest (more is an
-    InputError); mass_damping alpha 1/s (15: zeta 0.24 at 5 Hz; it halves the substep sensitivity of
-    implicit Euler's own damping, measured), stiffness_damping beta s: Rayleigh; gamma, chebyshev, polar, average:
+    InputError); mass_damping alpha 1/s (15: zeta 0.24 at 5 Hz),
+    stiffness_damping beta s (0.002: zeta 0.03 at 5 Hz, 0.19 at 30 Hz; with BDF2 it damps the ringing of
+    the stiff volume modes, which made 2x iterations change the offsets 10-40 %, docs/measurements/volume.md):
+    Rayleigh, on the velocity relative to the skinning; gamma, chebyshev, polar, average:
     see `pd.Params` (average = the F-bar volume term, which blew up on the default body: off); gravity:
     the world-frame term about the rest-pose sag; burn_in: lead-in frames (the
     motion's point reflection about frame 0, as in the surface model) dropped from the output; chunk:
@@ -67,11 +69,12 @@ class VolumeConfig:
     also as PD energy terms of weight limit x m / h^2 (`pd.Params.limit`; 0 = clamps only); cg: the global
     step by this many conjugate-gradient iterations on the sparse matrix (`pd.Params.cg`; 0 = dense inverse);
     base_thickness (m), base_freq (Hz): the thin layer under the skin outside the painted regions and off
-    head, hands and feet (`tissue.with_base_layer`; 0 = the painted regions only).
+    head, hands and feet (`tissue.with_base_layer`; 0 = the painted regions only); integrator: "euler"
+    (implicit Euler) or "bdf2" (`pd.Params.bdf2`).
     """
 
     layers: int = 1
-    substeps: int = 2
+    substeps: int = 1
     iterations: int = 10
     fps: float = 60.0
     poisson: float = 0.45
@@ -81,7 +84,7 @@ class VolumeConfig:
     fold: float = 0.5
     repair: float = 0.02
     mass_damping: float = 15.0
-    stiffness_damping: float = 0.0
+    stiffness_damping: float = 0.002
     gamma: float = 1.0 / 3.0
     chebyshev: float = 0.8
     polar: int = 2
@@ -97,6 +100,11 @@ class VolumeConfig:
     cg: int = 5
     base_thickness: float = 0.010
     base_freq: float = 10.0
+    integrator: str = "bdf2"
+
+    def __post_init__(self):
+        if self.integrator not in ("euler", "bdf2"):
+            raise ValueError(f"integrator {self.integrator!r}: use 'euler' or 'bdf2'")
 
     def replace(self, **kw) -> VolumeConfig:
         return dataclasses.replace(self, **kw)
@@ -104,7 +112,8 @@ class VolumeConfig:
     def params(self) -> pd.Params:
         return pd.Params(h=1.0 / (self.fps * self.substeps), iterations=self.iterations, alpha=self.mass_damping,
                          beta=self.stiffness_damping, gamma=self.gamma, chebyshev=self.chebyshev,
-                         polar=self.polar, average=self.average, limit=self.limit, cg=self.cg)
+                         polar=self.polar, average=self.average, limit=self.limit, cg=self.cg,
+                         bdf2=self.integrator == "bdf2")
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -244,7 +253,8 @@ class State(NamedTuple):
     V_skinned - 1| (the material's own change); peak (N,) max skin |x - x^|, m;
     rot (T, 4, N) the tets' rotations, unit quaternions (the PD local step's warm start); length (N,)
     frames of each sequence, lead-in included (the statistics skip the padding after it); pin (n_f, N) the
-    crease pin (`_pin`) at the last frame's pose."""
+    crease pin (`_pin`) at the last frame's pose; x_old, v_old (n_f, 3, N) the free nodes one step
+    earlier (the BDF2 history; implicit Euler ignores them)."""
 
     x: jax.Array
     v: jax.Array
@@ -264,6 +274,8 @@ class State(NamedTuple):
     rot: jax.Array
     length: jax.Array
     pin: jax.Array
+    x_old: jax.Array
+    v_old: jax.Array
 
 
 def _blend(weights, G, t):
@@ -322,7 +334,7 @@ def _frame(cfg: VolumeConfig, shape: Shape, state: State, inputs):
     ag_old, ag_new = _gravity_frame(shape, nf, state.G, g), _gravity_frame(shape, nf, G, g)
 
     def substep(s, carry):
-        x, v, xk, xhat, rot = carry
+        x, v, xk, xhat, rot, x_old, v_old = carry
         alpha = (s + 1).astype(jnp.float32) / S
         xs = (1.0 - alpha) * xh_old + alpha * xh
         xk_new, xhat_new = xs[nf:], xs[:nf]
@@ -334,10 +346,12 @@ def _frame(cfg: VolumeConfig, shape: Shape, state: State, inputs):
         depth = jnp.sqrt(jnp.sum(axis * axis, axis=1))
         hold = (xhat_new, pin, shape.reach, axis / jnp.maximum(depth, 1e-9)[:, None, :],
                 depth if cfg.contact else jnp.full_like(depth, 1e3))
-        x, v, _, rot = pd.step(shape.sys, par, x, v, xk, xk_new, (xhat_new - xhat) / h, a_ext, rot, hold)
-        return x, v, xk_new, xhat_new, rot
+        x_new, v_new, _, rot = pd.step(shape.sys, par, x, v, xk, xk_new, (xhat_new - xhat) / h, a_ext, rot, hold,
+                                       (x_old, v_old))
+        return x_new, v_new, xk_new, xhat_new, rot, x, v
 
-    x, v, xk, xhat, rot = jax.lax.fori_loop(0, S, substep, (state.x, state.v, state.xk, state.xhat, state.rot))
+    x, v, xk, xhat, rot, x_old, v_old = jax.lax.fori_loop(
+        0, S, substep, (state.x, state.v, state.xk, state.xhat, state.rot, state.x_old, state.v_old))
     x_all = jnp.concatenate([x, xk])
     j = pd.det3(pd.deformation(x_all[shape.sys.tets], shape.sys.grad))  # once per frame, not per substep
     skin = x_all[shape.skin]
@@ -368,6 +382,8 @@ def _frame(cfg: VolumeConfig, shape: Shape, state: State, inputs):
     dead = bad | (state.bad_frame >= 0)
     x = jnp.where(dead[None, None], xhat, x)
     v = jnp.where(dead[None, None], 0.0, v)
+    x_old = jnp.where(dead[None, None], xhat, x_old)
+    v_old = jnp.where(dead[None, None], 0.0, v_old)
     delta = jnp.where(dead[None, None], 0.0, delta)
     skin = jnp.where(dead[None, None], xh[shape.skin], skin)
     rot = jnp.where(dead[None, None], jnp.array([1.0, 0.0, 0.0, 0.0], x.dtype)[None, :, None], rot)
@@ -384,7 +400,7 @@ def _frame(cfg: VolumeConfig, shape: Shape, state: State, inputs):
                 during(jnp.maximum(state.skin_volume_change, change_of(v_skin, vol_rest)), state.skin_volume_change),
                 during(jnp.maximum(state.excess_volume_change, change_of(v_sim, v_skin)), state.excess_volume_change),
                 during(jnp.maximum(state.peak, jnp.sqrt(jnp.max(jnp.sum(u * u, axis=1), axis=0))), state.peak), rot,
-                state.length, pin_new)
+                state.length, pin_new, x_old, v_old)
     return new, (skin, delta)
 
 
@@ -404,9 +420,11 @@ def _start(cfg: VolumeConfig, shape: Shape, G0, t0, G1, t1, length) -> State:
     rot = pd.start_rotation(pd.deformation(x0[shape.sys.tets], shape.sys.grad))
     zg = jnp.zeros((shape.sys.group_volume.shape[0], n), jnp.float32)
     pin = _pin(cfg, shape, _skinned_det(shape, x0)) if cfg.crease > 0 else jnp.zeros((nf, n), jnp.float32)
-    return State(x0[:nf], (x1[:nf] - x0[:nf]) * cfg.fps, x0[nf:], x0[:nf], G0, t0, jnp.zeros((), jnp.int32),
+    v0 = (x1[:nf] - x0[:nf]) * cfg.fps
+    # The BDF2 history: the step before frame 0 at the same velocity.
+    return State(x0[:nf], v0, x0[nf:], x0[:nf], G0, t0, jnp.zeros((), jnp.int32),
                  zi - 1, zi, zi, jnp.ones((n,), jnp.float32), zg, zg, zg, jnp.zeros((n,), jnp.float32), rot, length,
-                 pin)
+                 pin, x0[:nf] - v0 / (cfg.fps * cfg.substeps), v0)
 
 
 # ---------------------------------------------------------------------------------------------------
