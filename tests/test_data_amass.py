@@ -24,7 +24,10 @@ def test_data_stage_simulates_amass_sequences_on_the_default_body(tmp_path):
                  "validation_subjects": [], "validation_motions": 0, "mirrors": False,
                  "held_out_motions": ["50004_punching_stageii"], "test_body_train_motions": 1,
                  "test_body_new_motions": 1, "new_motion_subjects": 1, "max_frames": 40, "batch": 4,
-                 "renders": 1}}))
+                 "renders": 1},
+        # The surface model: these synthetic poses are white noise frame to frame (limbs at metres per
+        # second), which the volume engine rightly stops as blow-ups; this test is about reading AMASS.
+        "sim": {"model": "membrane"}}))
     run = tmp_path / "run"
     assert main(["data", "--config", str(config), "--out", str(run)]) == 0
     splits = json.loads((run / "data" / "splits.json").read_text())

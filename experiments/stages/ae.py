@@ -140,17 +140,11 @@ def train_ae(deltas, subj, rests, faces, a: dict, latent: int, seed: int, ckpt: 
     """(params, config, history) of one autoencoder; with curves {"train": (d, s, r), "validation": (d, s, r)}
     (frames, subject index, rests) their mean vertex errors (mm) are recorded in history["val"] ~16 times."""
     from jsoft.models import soft_ae
-    from jsoft.train import TrainConfig, fit
+    from jsoft.train import TrainConfig
 
     config = soft_ae.SoftAEConfig(latent=latent, pca_dim=a["pca_dim_factor"] * latent, hidden=a["hidden"],
                                   units=a["units"], dropout=a["dropout"], lambda_norm=a["lambda_norm"],
                                   train_pca=a["train_pca"])
-    params = soft_ae.init(jax.random.key(seed), config, pca)
-    rests_j, faces_j = jnp.asarray(rests), jnp.asarray(faces)
-
-    def loss_fn(p, batch, key):
-        return soft_ae.loss(p, {"delta": batch["delta"], "rest": rests_j[batch["subject"]]}, key, config, faces_j)
-
     batch = min(a["batch_size"], len(deltas))
     steps = a["epochs"] * (len(deltas) // batch)
     if curves:
@@ -164,8 +158,8 @@ def train_ae(deltas, subj, rests, faces, a: dict, latent: int, seed: int, ckpt: 
     tc = TrainConfig(epochs=a["epochs"], batch_size=batch, learning_rate=a["learning_rate"],
                      seed=seed, checkpoint_every=1000, schedule="cosine", final_lr_scale=0.1,
                      validate_every=max(steps // 16, 1) if curves else 0)
-    params, history = fit(loss_fn, params, {"delta": deltas, "subject": subj}, tc, ckpt_dir=ckpt, resume=resume,
-                          desc=f"ae-{latent}", mesh=mesh, validate=validate)
+    params, history = soft_ae.train(config, pca, deltas, subj, rests, faces, tc, seed, ckpt_dir=ckpt, resume=resume,
+                                    desc=f"ae-{latent}", mesh=mesh, validate=validate)
     return params, config, history
 
 

@@ -138,8 +138,13 @@ def curve_figure(curves: dict, path: Path, title: str, floor_label: str) -> None
     plt.close(fig)
 
 
-def render_clips(model_params, body, clips, frames: int, gif_frames: int, out: Path, mocap=None) -> dict:
-    """Figure-8 style frames (new motion, new subject) and a GIF of a heavy and a thin body running."""
+RENDER_MM = 30.0  # top of the renders' colour scale (issue 20: jiggle of real 4D data reaches tens of mm)
+
+
+def render_clips(model_params, body, clips, frames: int, gif_frames: int, out: Path, mocap=None,
+                 vmax_mm: float = RENDER_MM) -> dict:
+    """Figure-8 style frames (new motion, new subject) and a GIF of a heavy and a thin body running, offset
+    magnitude coloured from 0 to vmax_mm."""
     from jsoft import api, motion
     from jsoft.body import skin
     from jsoft.motion import load_for_body, resample, retarget
@@ -169,17 +174,17 @@ def render_clips(model_params, body, clips, frames: int, gif_frames: int, out: P
             picks = sorted(np.argsort(speed)[::-1][: frames * 8:8][:frames]) if len(speed) > frames else range(len(posed))
             for f in picks:
                 images.append(render(posed[f] - np.array([trans[f][0], 0, trans[f][2]]), faces,
-                                     colors=colormap(mag[f], 0.0, 10.0), size=(240, 300)))
+                                     colors=colormap(mag[f], 0.0, vmax_mm), size=(240, 300)))
                 labels.append(f"beta1 {b1:+.1f}, t = {f / FPS:.2f} s")
             strips[label] = (posed, mag, trans)
         save_png(out / f"{clip}_colormap.png", tile(images, cols=frames, labels=labels,
-                                                    title=f"{clip}: offset magnitude, 0 (dark) to 10 mm (yellow)"))
+                                                    title=f"{clip}: offset magnitude, 0 (dark) to {vmax_mm:g} mm (yellow)"))
         written[clip] = f"renders/{clip}_colormap.png"
         if clip.startswith("09"):
             gif = []
             n = min(gif_frames, min(len(v[0]) for v in strips.values()))
             for f in range(n):
-                row = [render(p[f] - np.array([tr[f][0], 0, tr[f][2]]), faces, colors=colormap(m[f], 0.0, 10.0),
+                row = [render(p[f] - np.array([tr[f][0], 0, tr[f][2]]), faces, colors=colormap(m[f], 0.0, vmax_mm),
                               view="side", size=(200, 260)) for p, m, tr in strips.values()]
                 gif.append(np.concatenate(row, axis=1))
             save_gif(out / f"{clip}_heavy_thin.gif", gif, 30.0)

@@ -243,3 +243,17 @@ def loss(params: dict, batch: dict, key: Array | None, config: SoftAEConfig, fac
     surf = surface_error(delta, rec)
     norm = normal_error(batch["rest"], delta, rec, faces)
     return surf + config.lambda_norm * norm, {"surf": surf, "norm": norm}
+
+
+def train(config: SoftAEConfig, pca, delta, subject, rests, faces, train_config, seed: int = 0, **fit_kw):
+    """TrainResult (params, history) of an autoencoder started from `pca` and trained by `jsoft.train.fit`:
+    delta (F, V, 3) offsets of rest shapes rests[subject] ((B, V, 3), subject (F,) int); fit_kw go to fit."""
+    from jsoft.train import fit
+
+    params = init(jax.random.key(seed), config, pca)
+    rests_j, faces_j = jnp.asarray(rests), jnp.asarray(faces)
+
+    def loss_fn(p, batch, key):
+        return loss(p, {"delta": batch["delta"], "rest": rests_j[batch["subject"]]}, key, config, faces_j)
+
+    return fit(loss_fn, params, {"delta": delta, "subject": subject}, train_config, **fit_kw)

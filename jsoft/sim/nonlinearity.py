@@ -44,22 +44,16 @@ def train_autoencoder(train: Offsets, faces, pca, latent: int, steps: int, batch
     """(params, history) of a soft_ae of `latent` codes and 2 x latent PCA directions, started from `pca` (at
     least that many components) and trained `steps` Adam steps (cosine decay to 0.1 x the rate)."""
     from jsoft.models import soft_ae
-    from jsoft.train import TrainConfig, fit
+    from jsoft.train import TrainConfig
 
     config = soft_ae.SoftAEConfig(latent=latent, pca_dim=2 * latent, hidden=hidden, units=units, dropout=0.1,
                                   lambda_norm=lambda_norm, train_pca=True)
-    params = soft_ae.init(jax.random.key(seed), config, pca)
-    rest, faces_j = jnp.asarray(train.rest), jnp.asarray(faces)
-
-    def loss_fn(p, b, key):
-        return soft_ae.loss(p, {"delta": b["delta"], "rest": rest[b["subject"]]}, key, config, faces_j)
-
     batch = min(batch, len(train.delta))
     per_epoch = len(train.delta) // batch
     tc = TrainConfig(epochs=math.ceil(steps / per_epoch), batch_size=batch, learning_rate=learning_rate, seed=seed,
                      schedule="cosine", decay_steps=steps, final_lr_scale=0.1, checkpoint_every=10 ** 9)
-    params, history = fit(loss_fn, params, {"delta": train.delta, "subject": train.subject}, tc, stop_after=steps,
-                          progress=False, desc=f"nonlinearity-ae-{latent}")
+    params, history = soft_ae.train(config, pca, train.delta, train.subject, train.rest, faces, tc, seed,
+                                    stop_after=steps, progress=False, desc=f"nonlinearity-ae-{latent}")
     return params, history
 
 

@@ -380,10 +380,8 @@ def _frame(cfg: VolumeConfig, shape: Shape, state: State, inputs):
     # A sequence that blew up is parked on its skinning (zero offsets, fresh rotations) for the rest of
     # the batch: its output is dropped, and no NaN or runaway state stays in the scan.
     dead = bad | (state.bad_frame >= 0)
-    x = jnp.where(dead[None, None], xhat, x)
-    v = jnp.where(dead[None, None], 0.0, v)
-    x_old = jnp.where(dead[None, None], xhat, x_old)
-    v_old = jnp.where(dead[None, None], 0.0, v_old)
+    x, x_old = jnp.where(dead[None, None], xhat, x), jnp.where(dead[None, None], xhat, x_old)
+    v, v_old = jnp.where(dead[None, None], 0.0, v), jnp.where(dead[None, None], 0.0, v_old)
     delta = jnp.where(dead[None, None], 0.0, delta)
     skin = jnp.where(dead[None, None], xh[shape.skin], skin)
     rot = jnp.where(dead[None, None], jnp.array([1.0, 0.0, 0.0, 0.0], x.dtype)[None, :, None], rot)
@@ -420,11 +418,10 @@ def _start(cfg: VolumeConfig, shape: Shape, G0, t0, G1, t1, length) -> State:
     rot = pd.start_rotation(pd.deformation(x0[shape.sys.tets], shape.sys.grad))
     zg = jnp.zeros((shape.sys.group_volume.shape[0], n), jnp.float32)
     pin = _pin(cfg, shape, _skinned_det(shape, x0)) if cfg.crease > 0 else jnp.zeros((nf, n), jnp.float32)
-    v0 = (x1[:nf] - x0[:nf]) * cfg.fps
-    # The BDF2 history: the step before frame 0 at the same velocity.
-    return State(x0[:nf], v0, x0[nf:], x0[:nf], G0, t0, jnp.zeros((), jnp.int32),
-                 zi - 1, zi, zi, jnp.ones((n,), jnp.float32), zg, zg, zg, jnp.zeros((n,), jnp.float32), rot, length,
-                 pin, x0[:nf] - v0 / (cfg.fps * cfg.substeps), v0)
+    v0 = (x1[:nf] - x0[:nf]) * cfg.fps  # the BDF2 history: the step before frame 0 at the same velocity
+    return State(x0[:nf], v0, x0[nf:], x0[:nf], G0, t0, jnp.zeros((), jnp.int32), zi - 1, zi, zi,
+                 jnp.ones((n,), jnp.float32), zg, zg, zg, jnp.zeros((n,), jnp.float32), rot, length, pin,
+                 x0[:nf] - v0 / (cfg.fps * cfg.substeps), v0)
 
 
 # ---------------------------------------------------------------------------------------------------
