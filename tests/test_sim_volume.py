@@ -161,6 +161,47 @@ def test_bdf2_is_closer_to_the_fine_solution_and_converges_faster_than_implicit_
     assert err[1 / 60, True] / err[1 / 120, True] > err[1 / 60, False] / err[1 / 120, False] + 0.3
 
 
+def test_shear_damping_damps_a_shear_mode_far_less_than_damping_through_the_pd_matrix():
+    """A block sheared sideways on a fixed base rings in its shear mode. Stiffness damping beta through the
+    PD matrix L, whose volume weights (13.5x the shear weights at Poisson 0.45) resist shear too, damps it
+    several times more than the same beta through the shear weights alone (why the default's free decay
+    is over-damped, docs/measurements/volume.md); both damp more than no stiffness damping. (Measured at
+    beta 0.01 s: 0.03 without, 0.16 shear-only, over-damped through L; the shear-only matrix still damps
+    ~3.5x more than beta omega / 2, as its G^T G resists the mode's rotation part too.)"""
+    from jsoft.sim.signals import fit_damped_oscillation
+
+    nodes, t, nv = block(layers=2, n=2)
+    free = np.arange(len(nodes)) < 2 * nv  # the bottom layer holds it
+    order = np.concatenate([np.flatnonzero(free), np.flatnonzero(~free)])
+    inv = np.argsort(order)
+    x0 = nodes[order] + np.outer(0.2 * (nodes[order][:, 1] + 0.1), [1.0, 0.0, 0.0])  # 2 cm at the top
+    xk = nodes[order][free.sum():]
+    h, every = 1 / 480, 8
+
+    def zeta(beta: float, shear: bool, frames: int = 150):  # damping ratio of the top layer's sideways motion
+        sys, par = system(nodes[order], inv[t], int(free.sum()), h=h, iterations=30, bdf2=True, beta=beta,
+                          shear_damping=shear)
+        x = jnp.asarray(x0[: free.sum(), :, None], jnp.float32)
+        k = jnp.asarray(xk[..., None], jnp.float32)
+        v, zero, past = jnp.zeros_like(x), jnp.zeros_like(x), None
+        r = pd.start_rotation(pd.deformation(jnp.concatenate([x, k])[sys.tets], sys.grad))
+        out = []
+        for i in range(frames * every):
+            x_new, v_new, _, r = step(sys, par, x, v, k, k, zero, zero, r, None, past)
+            past, x, v = (x, v), x_new, v_new
+            if (i + 1) % every == 0:
+                out.append(float(np.asarray(x[:nv, 0, 0]).mean()))
+        out = np.asarray(out)
+        return fit_damped_oscillation(out - out[-30:].mean(), 60.0)
+
+    f0, z0 = zeta(0.0, True)
+    fs, zs = zeta(0.01, True)
+    fl, zl = zeta(0.01, False)
+    assert 0.5 < f0 < 5.0 and z0 < 0.1  # BDF2 at h = 1/480 s: barely any damping of its own
+    assert z0 + 0.5 * 0.01 * np.pi * f0 < zs  # at least half of beta omega / 2 on top
+    assert np.isnan(zl) or zl > 3.0 * zs  # through L: several times more, or over-damped
+
+
 def test_squash_keeps_volume_at_poisson_049():
     """Top face pressed down 10 % with the bottom fixed: near-incompressible flesh bulges sideways."""
     nodes, t, nv = block(layers=3, n=3)

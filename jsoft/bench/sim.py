@@ -38,6 +38,8 @@ def synthetic_motion(body, frames: int, fps: float = 60.0, seed: int = 0, speed:
     for j, name in enumerate(names):
         low = name.lower()
         side = -1.0 if ("right" in low or low.startswith("r")) else 1.0
+        if j == 0:  # the root ("Hips" on the CMU rig) only bounces: a swing of the whole body about it
+            continue  # moved the head and feet at up to 30 m/s in the lead-in (a blow-up for the volume model)
         if any(w in low for w in ("upleg", "hip")) and "joint" not in low:
             theta[:, j, 0] = 0.6 * side * np.sin(step)
         elif low.endswith("leg") or "knee" in low:

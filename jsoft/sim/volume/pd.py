@@ -49,7 +49,9 @@ class Params(NamedTuple):
     grows with the free nodes, the dense inverse's with their square. bdf2: the second-order backward
     differentiation formula instead of implicit Euler (`step`); its numerical damping is third order in
     h instead of first, so the jiggle depends far less on the step (implicit Euler damps a 5 Hz mode at
-    h = 1/60 s with zeta ~0.26 of its own, more than the Rayleigh term)."""
+    h = 1/60 s with zeta ~0.26 of its own, more than the Rayleigh term); shear_damping: the stiffness
+    damping beta acts through the shear weights' matrix alone instead of L (whose volume weights also
+    resist shear: with L, beta damps shear modes ~14x more than beta omega / 2, measured)."""
 
     h: float
     iterations: int = 10
@@ -64,6 +66,7 @@ class Params(NamedTuple):
     slack: float = 1.5
     cg: int = 0
     bdf2: bool = False
+    shear_damping: bool = False
 
     @property
     def h_solve(self) -> float:
@@ -133,7 +136,8 @@ def build_system(rest_nodes, tets, num_free: int, mu, lam, density: float, param
         raise ValueError("a free node belongs to no tet")
     h = params.h_solve
     lap = laplacian(tets, grad, w_s + w_v, n)[:num_free, :num_free]
-    k = ((1.0 + params.beta / h) * lap
+    damp = laplacian(tets, grad, w_s, n)[:num_free, :num_free] if params.shear_damping else lap
+    k = (lap + params.beta / h * damp
          + scipy.sparse.diags(node_mass[:num_free] * (1.0 + params.alpha * h + params.limit) / h ** 2)).tocsr()
     if params.cg or not num_free:  # the sparse solve needs no dense matrix
         k_inv = np.zeros((0, 0))
@@ -450,16 +454,19 @@ def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r, hold=None, 
         x, v = (4.0 * x - x_old) / 3.0, (4.0 * v - v_old) / 3.0
     m = sys.mass[:, None]
     w = (sys.w_shear + sys.w_volume)[:, None, None]
-    # The kinematic nodes' part of (1 + beta / h) L x+ moves to the right-hand side; stiffness damping
-    # adds beta L (x / h + vhat) over all nodes (vhat of a kinematic node is its own velocity).
+    # The kinematic nodes' part of (L + beta / h D) x+ moves to the right-hand side; stiffness damping
+    # adds beta D (x / h + vhat) over all nodes (vhat of a kinematic node is its own velocity); D = L, or
+    # the shear weights' matrix with par.shear_damping.
     x_kin = jnp.concatenate([jnp.zeros_like(x), xk_new])
-    const = -(1.0 + par.beta / h) * deformation(x_kin[sys.tets], sys.grad)
+    d_kin = deformation(x_kin[sys.tets], sys.grad)
+    const = -w * d_kin
     if par.beta:
         ref = jnp.concatenate([x / h + vhat, xk / h + (xk_new - xk) / h])
-        const = const + par.beta * deformation(ref[sys.tets], sys.grad)
+        w_damp = sys.w_shear[:, None, None] if par.shear_damping else w
+        const = const + par.beta * w_damp * (deformation(ref[sys.tets], sys.grad) - d_kin / h)
     y = x + h * v + h * h * a_ext
     # G^T is linear: the constant part's node forces join the right-hand side once per step.
-    b = m * y / (h * h) + par.alpha * m * (x / h + vhat) + node_forces(sys, w * const)
+    b = m * y / (h * h) + par.alpha * m * (x / h + vhat) + node_forces(sys, const)
 
     rho = par.chebyshev
 

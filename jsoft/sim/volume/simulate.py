@@ -70,7 +70,7 @@ class VolumeConfig:
     step by this many conjugate-gradient iterations on the sparse matrix (`pd.Params.cg`; 0 = dense inverse);
     base_thickness (m), base_freq (Hz): the thin layer under the skin outside the painted regions and off
     head, hands and feet (`tissue.with_base_layer`; 0 = the painted regions only); integrator: "euler"
-    (implicit Euler) or "bdf2" (`pd.Params.bdf2`).
+    (implicit Euler) or "bdf2" (`pd.Params.bdf2`); shear_damping: `pd.Params.shear_damping`.
     """
 
     layers: int = 1
@@ -101,6 +101,7 @@ class VolumeConfig:
     base_thickness: float = 0.010
     base_freq: float = 10.0
     integrator: str = "bdf2"
+    shear_damping: bool = False
 
     def __post_init__(self):
         if self.integrator not in ("euler", "bdf2"):
@@ -113,7 +114,7 @@ class VolumeConfig:
         return pd.Params(h=1.0 / (self.fps * self.substeps), iterations=self.iterations, alpha=self.mass_damping,
                          beta=self.stiffness_damping, gamma=self.gamma, chebyshev=self.chebyshev,
                          polar=self.polar, average=self.average, limit=self.limit, cg=self.cg,
-                         bdf2=self.integrator == "bdf2")
+                         bdf2=self.integrator == "bdf2", shear_damping=self.shear_damping)
 
 
 # ---------------------------------------------------------------------------------------------------
