@@ -15,11 +15,12 @@ by local / global alternation. Local: per tet the deformation gradient F = Ds Dm
     det = 1; a larger gamma
     over-relaxes it (a smaller weight in the global matrix for the same stiffness), but at 2/3 the
     iterations of thin, stiff tets oscillate with a factor near -1 and blew up (measured).
-Global: (M (1 + alpha h) / h^2 + (1 + beta / h) L) x+ = rhs, L = sum_t w_t G_t^T G_t, a constant matrix per
-body shape whose dense inverse is computed once and applied as one matmul for all sequences. Damping is
-Rayleigh-style (alpha M + beta L) on the velocity RELATIVE to the skinned motion (`vhat`), so a body that
-moves rigidly with its skeleton is not dragged. Optional Chebyshev acceleration of the iterations
-(Wang 2015). Layout: nodes (n, 3, N), tet matrices (T, 3, 3, N), sequences LAST (contiguous gathers).
+Global: (M (1 + alpha h) / h^2 + L + beta / h D) x+ = rhs, L = sum_t w_t G_t^T G_t and D = L (or the shear
+weights' part, `Params.shear_damping`), a constant matrix per body shape (its sparse rows for a few CG
+iterations, or its dense inverse as one matmul for all sequences). Damping is Rayleigh-style (alpha M +
+beta D) on the velocity RELATIVE to the skinned motion (`vhat`), so a body that moves rigidly with its
+skeleton is not dragged. BDF2 (`Params.bdf2`) is the same step at 2 h / 3 from extrapolated x and v.
+Optional Chebyshev acceleration of the iterations (Wang 2015). Layout: nodes (n, 3, N), tet matrices (T, 3, 3, N), sequences LAST (contiguous gathers).
 """
 from __future__ import annotations
 
@@ -50,8 +51,9 @@ class Params(NamedTuple):
     differentiation formula instead of implicit Euler (`step`); its numerical damping is third order in
     h instead of first, so the jiggle depends far less on the step (implicit Euler damps a 5 Hz mode at
     h = 1/60 s with zeta ~0.26 of its own, more than the Rayleigh term); shear_damping: the stiffness
-    damping beta acts through the shear weights' matrix alone instead of L (whose volume weights also
-    resist shear: with L, beta damps shear modes ~14x more than beta omega / 2, measured)."""
+    damping beta acts through the shear weights' matrix alone instead of L (whose volume weights, 13.5x
+    the shear weights at Poisson 0.45, resist shear too: through L the default's beta over-damps the
+    body's shear modes, measured in docs/measurements/volume.md)."""
 
     h: float
     iterations: int = 10
@@ -435,7 +437,7 @@ def project(x, hold, slack: float = 1.0, pin: bool = True):
 
 
 def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r, hold=None, past=None):
-    """One implicit-Euler step of every sequence.
+    """One implicit step (implicit Euler, or BDF2 with par.bdf2) of every sequence.
 
     x, v (n_f, 3, N) free positions / velocities; xk, xk_new (n_k, 3, N) kinematic positions at the start
     and end of the step; vhat (n_f, 3, N) skinned velocity of the free nodes (the damping's reference);
