@@ -331,15 +331,23 @@ def volume_config(cfg: dict):
     return VolumeConfig(fps=SIM_FPS, burn_in=cfg["data"]["burn_in"]).replace(**vol)
 
 
+def engine_config(cfg: dict):
+    """The run's engine settings: the VolumeConfig (`volume_config`) or the membrane's SimConfig."""
+    from jsoft.sim import SimConfig
+
+    if cfg["sim"]["model"] == "volume":
+        return volume_config(cfg)
+    return SimConfig(substeps=cfg["data"]["substeps"], burn_in=cfg["data"]["burn_in"], fps=SIM_FPS)
+
+
 def simulator(cfg: dict, body, betas, regions=None, devices=None):
     """The run's soft-tissue engine (`sim.model`) with the data stage's settings, for sequences of the
     shapes `betas` (the volume engine makes its tet layout valid for all of them)."""
-    from jsoft.sim import SimConfig, Simulator
+    from jsoft.sim import Simulator
 
-    d = cfg["data"]
+    batch = cfg["data"]["batch"]
     if cfg["sim"]["model"] == "volume":
         from jsoft.sim.volume import VolumeSimulator
 
-        return VolumeSimulator(body, volume_config(cfg), batch=d["batch"], regions=regions, betas=betas)
-    config = SimConfig(substeps=d["substeps"], burn_in=d["burn_in"], fps=SIM_FPS)
-    return Simulator(body, config, batch=d["batch"], regions=regions, devices=devices)
+        return VolumeSimulator(body, engine_config(cfg), batch=batch, regions=regions, betas=betas)
+    return Simulator(body, engine_config(cfg), batch=batch, regions=regions, devices=devices)

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.validation_common import RUN_CLIPS, WALK_CLIPS, judge, motion_category, within  # noqa: F401
+from experiments.validation_common import judge, motion_category, within
 from jsoft.body import regions as R
 from jsoft.data import names as seqnames
 from jsoft.sim.checks import (

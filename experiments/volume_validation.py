@@ -49,9 +49,9 @@ VOLUME_TARGETS = {
 }
 
 
-def judged(name: str, value, row: str | None = None) -> dict:
-    """{"value", "target", "ok"} of target `row` (default: `name`) of VOLUME_TARGETS."""
-    return judge(VOLUME_TARGETS[row or name], value)
+def judged(row: str, value) -> dict:
+    """{"value", "target", "ok"} of target `row` of VOLUME_TARGETS (per-region entries share their row)."""
+    return judge(VOLUME_TARGETS[row], value)
 
 
 class Budget(NamedTuple):
@@ -347,14 +347,14 @@ def _targets(ds, ctl) -> dict:
            "excess_volume_change_max": judged("excess_volume_change_max",
                                               max(vol["excess_volume_change"].values(), default=nan))}
     for region, r in grav["regions"].items():
-        tgt[f"gravity_sag_mm_{region}"] = judged(f"gravity_sag_mm_{region}", r["sag_mm"], "gravity_sag_mm")
+        tgt[f"gravity_sag_mm_{region}"] = judged("gravity_sag_mm", r["sag_mm"])
     for pair, r in ds["contact"]["pairs"].items():
-        tgt[f"penetration_mm_{pair}"] = judged(pair, r["simulated"]["max_mm"], "penetration_mm")
+        tgt[f"penetration_mm_{pair}"] = judged("penetration_mm", r["simulated"]["max_mm"])
     tgt["whole_body_mean_mm"] = judged("whole_body_mean_mm", ds["whole_body_mean_mm"])
     tgt["running_soft_max_mm"] = judged("running_soft_max_mm", ds.get("running_soft_max", {}).get("median_mm", nan))
     tgt["still_vertex_fraction"] = judged("still_vertex_fraction", ds["still_vertex_fraction"])
     for region, r in ctl["free_decay"].items():
-        tgt[f"free_decay_hz_{region}"] = judged(region, r["freq_hz"], "free_decay_hz")
+        tgt[f"free_decay_hz_{region}"] = judged("free_decay_hz", r["freq_hz"])
     tgt["energy_above_15hz"] = judged("energy_above_15hz", ds["energy_above_15hz"])
     tgt["fat_ratio"] = judged("fat_ratio", fat["ratio_mean_offset"])
     tgt["fat_speed_ratio"] = judged("fat_speed_ratio", fat["ratio_speed"])

@@ -7,7 +7,7 @@ import pytest
 
 from experiments.data_validation import validate_dataset
 from experiments.run import main
-from experiments.stages.data import volume_config
+from experiments.common import volume_config
 from experiments.volume_validation import VOLUME_TARGETS, Budget, judged
 from jsoft.body import default
 from jsoft.body.toy import toy_body

@@ -147,19 +147,14 @@ def train_ae(deltas, subj, rests, faces, a: dict, latent: int, seed: int, ckpt: 
                                   train_pca=a["train_pca"])
     batch = min(a["batch_size"], len(deltas))
     steps = a["epochs"] * (len(deltas) // batch)
-    if curves:
-        err = jax.jit(lambda p, d: jnp.sum(jnp.mean(jnp.linalg.norm(soft_ae.reconstruct(p, d) - d, axis=-1), -1)))
+    def validate(p):
+        return {f"{k}_mm": soft_ae.mean_error_mm(p, d) for k, (d, _, _) in curves.items()}
 
-        def validate(p):  # compiled once: the params are an argument
-            return {f"{k}_mm": 1000.0 * sum(float(err(p, jnp.asarray(d[i:i + 512]))) for i in range(0, len(d), 512)) / len(d)
-                    for k, (d, _, _) in curves.items()}
-    else:
-        validate = None
     tc = TrainConfig(epochs=a["epochs"], batch_size=batch, learning_rate=a["learning_rate"],
                      seed=seed, checkpoint_every=1000, schedule="cosine", final_lr_scale=0.1,
                      validate_every=max(steps // 16, 1) if curves else 0)
     params, history = soft_ae.train(config, pca, deltas, subj, rests, faces, tc, seed, ckpt_dir=ckpt, resume=resume,
-                                    desc=f"ae-{latent}", mesh=mesh, validate=validate)
+                                    desc=f"ae-{latent}", mesh=mesh, validate=validate if curves else None)
     return params, config, history
 
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.common import SIM_FPS, simulator, volume_config  # noqa: F401 (volume_config: the stage's API)
+from experiments.common import SIM_FPS, engine_config, simulator
 
 DEFAULTS = {
     "data": {
@@ -218,7 +218,6 @@ def run(args: argparse.Namespace) -> int:
     from experiments.common import Timer, load_body, setup, update_metrics
     from jsoft import motion
     from jsoft.data.store import read_splits
-    from jsoft.sim import SimConfig
     from jsoft.body.regions import breast_prominence, breast_score, fatness, paint
 
     cfg, run_dir = setup(args, "data")
@@ -236,7 +235,7 @@ def run(args: argparse.Namespace) -> int:
     splits["breast_score"] = {s: float(breast_score(breast_prominence(body, b, regions))) for s, b in subjects.items()}
     splits["fps"] = FPS
     model = cfg["sim"]["model"]
-    config = SimConfig(substeps=d["substeps"], burn_in=d["burn_in"], fps=FPS) if model == "membrane" else volume_config(cfg)
+    config = engine_config(cfg)
     # Sequences an earlier run of this plan lost to a blow-up are not in its dataset (--force retries them).
     failed = read_splits(run_dir).get("failed", {}) if (out / "splits.json").exists() and not args.force else {}
     splits["sequences"] = {k: [n for n in v if n not in failed] for k, v in splits["sequences"].items()}

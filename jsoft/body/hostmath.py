@@ -62,11 +62,19 @@ def joint_affines(body, beta, theta, trans) -> tuple[np.ndarray, np.ndarray]:
     return g, t
 
 
+def face_normals(vertices, faces, normalize: bool = True) -> np.ndarray:
+    """Face normals (F, 3) of one counter-clockwise mesh (V, 3): unit (outward), or 2 x area long."""
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces)
+    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30) if normalize else n
+
+
 def vertex_normals(vertices, faces) -> np.ndarray:
     """Area-weighted unit vertex normals (V, 3) of one mesh (V, 3)."""
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces)
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    fn = face_normals(v, f, normalize=False)
     n = np.zeros_like(v)
     for k in range(3):
         np.add.at(n, f[:, k], fn)

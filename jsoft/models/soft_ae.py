@@ -245,6 +245,18 @@ def loss(params: dict, batch: dict, key: Array | None, config: SoftAEConfig, fac
     return surf + config.lambda_norm * norm, {"surf": surf, "norm": norm}
 
 
+@jax.jit
+def _error_sum(params: dict, delta: Array) -> Array:
+    return jnp.sum(jnp.mean(jnp.linalg.norm(reconstruct(params, delta) - delta, axis=-1), -1))
+
+
+def mean_error_mm(params: dict, delta, chunk: int = 512) -> float:
+    """Mean per-vertex reconstruction error (mm) over frames delta (N, V, 3), in chunks of frames (compiled
+    once per chunk shape: the params are an argument)."""
+    total = sum(float(_error_sum(params, jnp.asarray(delta[i:i + chunk]))) for i in range(0, len(delta), chunk))
+    return 1000.0 * total / max(len(delta), 1)
+
+
 def train(config: SoftAEConfig, pca, delta, subject, rests, faces, train_config, seed: int = 0, **fit_kw):
     """TrainResult (params, history) of an autoencoder started from `pca` and trained by `jsoft.train.fit`:
     delta (F, V, 3) offsets of rest shapes rests[subject] ((B, V, 3), subject (F,) int); fit_kw go to fit."""

@@ -82,7 +82,7 @@ def subspace_errors(train: Offsets, test: Offsets, faces, sizes=(25, 50, 100), s
         row = {"size": size, "pca_mm": pca_mm, "ae_mm": None, "gain": None, "final_loss": None}
         if steps > 0:  # steps = 0: PCA only
             params, history = train_autoencoder(train, faces, full, size, steps, seed=seed, **ae)
-            row["ae_mm"] = mean_error_mm(lambda d, p=params: soft_ae.reconstruct(p, d), test.delta)
+            row["ae_mm"] = soft_ae.mean_error_mm(params, test.delta)
             row["gain"] = 1.0 - row["ae_mm"] / max(pca_mm, 1e-12)
             row["final_loss"] = float(history["loss"][-1]) if len(history["loss"]) else None
         out["rows"].append(row)

@@ -188,12 +188,6 @@ def convergence(sim, job: Job, base=None) -> dict:
 # Contact: penetration depth between body parts
 
 
-def _face_normals(verts, faces) -> np.ndarray:
-    """Unit outward normals (F, 3) of a counter-clockwise mesh."""
-    n = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-30)
-
-
 def winding_number(points, verts, faces, chunk: int = 16) -> np.ndarray:
     """Generalised winding number (P,) of a closed outward mesh at points (P, 3): the faces' solid angles
     / 4 pi (Van Oosterom & Strackee). 0 outside, 1 inside, 1/2 on the surface itself; a point of a surface
@@ -240,7 +234,7 @@ def penetration_depth(points, verts, faces, part, radius: float = 0.08, table=No
     V)` and the unit face normals of verts, when the caller has them."""
     points, verts, faces = np.asarray(points, np.float64), np.asarray(verts, np.float64), np.asarray(faces)
     table = incidence(faces.ravel(), len(verts)) if table is None else table
-    normals = _face_normals(verts, faces) if normals is None else normals
+    normals = hostmath.face_normals(verts, faces) if normals is None else normals
     depth = _local_depth(points, verts, faces, part, radius, table, normals)
     hit = np.flatnonzero(depth > 0)
     if len(hit):
@@ -295,7 +289,7 @@ def contact_depths(verts, faces, parts: dict, radius: float = 0.08) -> dict:
     table = incidence(faces.ravel(), np.shape(verts)[1])
     out = {name: np.zeros(len(verts)) for name in parts}
     for t, v in enumerate(np.asarray(verts, np.float64)):
-        normals = _face_normals(v, faces)
+        normals = hostmath.face_normals(v, faces)
         for name, (a, b) in parts.items():
             out[name][t] = max(_deepest(v[a], v, faces, b, radius, table, normals),
                                _deepest(v[b], v, faces, a, radius, table, normals))

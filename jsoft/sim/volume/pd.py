@@ -436,6 +436,11 @@ def project(x, hold, slack: float = 1.0, pin: bool = True):
     return target + d * (1.0 - weight[:, None, :]) if pin else target + d
 
 
+def start_history(x, v, h: float):
+    """(x_old, v_old) of a history at constant velocity, one step h before (x, v): BDF2's first step."""
+    return x - h * v, v
+
+
 def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r, hold=None, past=None):
     """One implicit step (implicit Euler, or BDF2 with par.bdf2) of every sequence.
 
@@ -444,7 +449,7 @@ def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r, hold=None, 
     a_ext (n_f, 3, N) external acceleration (gravity); r (T, 4, N) the tets' rotations (unit quaternions,
     the warm start);
     hold: None or the position constraints of `project`, applied after every global solve; past: with
-    par.bdf2, the previous step's (x, v) (None: a history at constant velocity, x - h v and v).
+    par.bdf2, the previous step's (x, v) (None: `start_history`).
     Returns (x+, v+, det F (T, N) at x+, rotations).
 
     BDF2 is the same minimisation with x, v replaced by (4 x - x_old) / 3, (4 v - v_old) / 3 and h by
@@ -452,7 +457,7 @@ def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r, hold=None, 
     """
     h = par.h_solve
     if par.bdf2:
-        x_old, v_old = (x - par.h * v, v) if past is None else past
+        x_old, v_old = start_history(x, v, par.h) if past is None else past
         x, v = (4.0 * x - x_old) / 3.0, (4.0 * v - v_old) / 3.0
     m = sys.mass[:, None]
     w = (sys.w_shear + sys.w_volume)[:, None, None]

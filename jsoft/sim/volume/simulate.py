@@ -419,10 +419,10 @@ def _start(cfg: VolumeConfig, shape: Shape, G0, t0, G1, t1, length) -> State:
     rot = pd.start_rotation(pd.deformation(x0[shape.sys.tets], shape.sys.grad))
     zg = jnp.zeros((shape.sys.group_volume.shape[0], n), jnp.float32)
     pin = _pin(cfg, shape, _skinned_det(shape, x0)) if cfg.crease > 0 else jnp.zeros((nf, n), jnp.float32)
-    v0 = (x1[:nf] - x0[:nf]) * cfg.fps  # the BDF2 history: the step before frame 0 at the same velocity
+    v0 = (x1[:nf] - x0[:nf]) * cfg.fps
     return State(x0[:nf], v0, x0[nf:], x0[:nf], G0, t0, jnp.zeros((), jnp.int32), zi - 1, zi, zi,
                  jnp.ones((n,), jnp.float32), zg, zg, zg, jnp.zeros((n,), jnp.float32), rot, length, pin,
-                 x0[:nf] - v0 / (cfg.fps * cfg.substeps), v0)
+                 *pd.start_history(x0[:nf], v0, cfg.params().h))
 
 
 # ---------------------------------------------------------------------------------------------------
