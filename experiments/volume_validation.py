@@ -156,10 +156,11 @@ def _dataset(run_dir, body, splits, regions, free, budget: Budget, fps: float) -
     from jsoft.data.names import subject_of
     from jsoft.data.store import read_truth
     from jsoft.sim.signals import band_fraction, motion_features, spectrum
-    from jsoft.sim.volume.checks import contact_depths, contact_parts, skinned
+    from jsoft.body.regions import contact_parts
+    from jsoft.sim.volume.checks import contact_depths, skinned
 
     seq = splits["sequences"]
-    parts = contact_parts(body)
+    parts, surfaces = contact_parts(body), contact_parts(body, 0)
     stats = R.population_stats(body)
     soft = regions.label != regions.index(R.STIFF)
     rows, depth = [], {p: {"simulated": [], "lbs": []} for p in parts}
@@ -195,7 +196,7 @@ def _dataset(run_dir, body, splits, regions, free, budget: Budget, fps: float) -
                 sampled += len(pick)
                 lbs = skinned(body, t["beta"], t["theta"][pick], t["trans"][pick])
                 for key, v in (("simulated", verts[pick]), ("lbs", lbs)):
-                    for pair, d in contact_depths(v, body.faces, parts).items():
+                    for pair, d in contact_depths(v, body.faces, parts, surfaces).items():
                         depth[pair][key].append(1000.0 * d)
                 if part == "validation":
                     continue

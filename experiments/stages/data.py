@@ -33,6 +33,9 @@ DEFAULTS = {
         "test_body_new_motions": 2,  # held-out motions each test subject performs (new body and motion)
         "new_motion_subjects": 2,  # training subjects that perform each held-out motion (new motion)
         "max_frames": 480,  # frames per sequence at 60 fps (clips are cut to this length)
+        # Upper arms and thighs swung outwards where the retargeted pose sinks them more than this into the
+        # torso / the other thigh (jsoft.motion.clearance: clips of slim subjects on wider bodies); 0 = off.
+        "clearance_mm": 5.0,
         "burn_in": 30,  # lead-in frames the simulator adds before frame 0 and drops (no clip frame is lost)
         "substeps": 6,
         "batch": 16,  # sequences simulated together (the volume engine: 1.27x per frame over 8, measured)
@@ -171,17 +174,21 @@ def _group_pairs(d: dict, train_subj, new_subj, new_motions, known_motions) -> l
 
 def motion_of(clip_path, body, beta, mirror: bool, d: dict):
     """theta, trans of a clip retargeted onto this body (at its shape) at 60 fps: (T, K, 3), (T, 3),
-    T <= max_frames. The simulator adds its own burn-in before frame 0 (a point reflection of the motion),
+    T <= max_frames, the limbs cleared of the body (`clear_limbs`, data.clearance_mm). The simulator adds its own burn-in before frame 0 (a point reflection of the motion),
     so every frame of a clip is kept, even for the 1 s running clips."""
     from jsoft.motion import load_for_body, resample, retarget
     from jsoft.motion import mirror as mirror_motion
+    from jsoft.motion.clearance import clear_limbs
 
     theta, trans, fps = retarget(load_for_body(clip_path, body), body, beta)
     theta, trans = resample(theta, trans, fps, FPS)
     if mirror:
         theta, trans = mirror_motion(theta, trans, body, beta)
     n = d["max_frames"]
-    return np.asarray(theta[:n], np.float32), np.asarray(trans[:n], np.float32)
+    theta, trans = theta[:n], trans[:n]
+    if d["clearance_mm"] > 0:
+        theta, _ = clear_limbs(body, beta, theta, trans, FPS, allowance=d["clearance_mm"] / 1000.0)
+    return np.asarray(theta, np.float32), np.asarray(trans, np.float32)
 
 
 def render_subject(body, name, beta, verts, offsets, n: int, out: Path):
@@ -305,11 +312,14 @@ def _simulate(args, cfg, run_dir, body, files, subjects, splits, names, config, 
     devices = distributed.local_mesh(distributed.mesh_from_config(cfg))
     model = cfg["sim"]["model"]
     jobs, frames_total = [], 0
+    bar = progress_bar(len(todo), "motions", unit="sequence")  # retargeting and limb clearance, ~1 s each
     for n in todo:
         subject, motion = seqnames.split(n)
         theta, trans = motion_of(files[seqnames.clip_of(motion)], body, subjects[subject], seqnames.is_mirror(motion), d)
         jobs.append(Job(n, subjects[subject], theta, trans))
         frames_total += len(theta)
+        bar.update()
+    bar.close()
     heavy = min(subjects, key=lambda s: subjects[s][1])
     thin = max(subjects, key=lambda s: subjects[s][1])
     renders = {}

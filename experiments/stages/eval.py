@@ -142,9 +142,9 @@ RENDER_MM = 30.0  # top of the renders' colour scale (issue 20: jiggle of real 4
 
 
 def render_clips(model_params, body, clips, frames: int, gif_frames: int, out: Path, mocap=None,
-                 vmax_mm: float = RENDER_MM) -> dict:
+                 vmax_mm: float = RENDER_MM, clearance_mm: float = 0.0) -> dict:
     """Figure-8 style frames (new motion, new subject) and a GIF of a heavy and a thin body running, offset
-    magnitude coloured from 0 to vmax_mm."""
+    magnitude coloured from 0 to vmax_mm; clearance_mm: the data stage's limb clearance (`clear_limbs`)."""
     from jsoft import api, motion
     from jsoft.body import skin
     from jsoft.motion import load_for_body, resample, retarget
@@ -165,6 +165,8 @@ def render_clips(model_params, body, clips, frames: int, gif_frames: int, out: P
             theta, trans, fps = retarget(load_for_body(files[clip], body), body, beta)
             theta, trans = resample(theta, trans, fps, FPS)
             theta, trans = theta[:600], trans[:600]
+            if clearance_mm > 0:
+                theta, _ = motion.clear_limbs(body, beta, theta, trans, FPS, allowance=clearance_mm / 1000.0)
             off = np.asarray(jax.jit(api.apply)(model_params, api.descriptor(model_params, jnp.asarray(theta),
                                                                               jnp.asarray(trans), FPS), jnp.asarray(beta)))
             mag = np.linalg.norm(off, axis=-1) * 1000
@@ -474,7 +476,7 @@ def run(args: argparse.Namespace) -> int:
     print("eval: renders", flush=True)
     with Timer() as t:
         renders = render_clips(full, body, e["render_clips"], e["render_frames"], e["gif_frames"], run_dir / "renders",
-                               cfg["data"]["mocap"])
+                               cfg["data"]["mocap"], clearance_mm=cfg["data"]["clearance_mm"])
     timings["render_s"] = t.s
     sweeps = [json.loads(Path(p).read_text()) for p in sorted(glob.glob(str(run_dir / "sweeps" / "*.json")))]
     split_counts = {part: {"sequences": len(splits["sequences"][part]), "subjects": len(splits["subjects"].get(part, []))}

@@ -85,6 +85,41 @@ def joint_parts(joint_names) -> tuple[str, ...]:
 
 
 # ---------------------------------------------------------------------------------------------------
+# Parts that touch
+
+
+def _rings(faces, num_vertices: int, mask, rings: int) -> np.ndarray:
+    """(V,) bool: the vertices within `rings` edges of a vertex in mask."""
+    idx, ok = neighbours(faces, num_vertices)
+    out = np.asarray(mask, bool).copy()
+    for _ in range(rings):
+        out = out | (out[idx] & ok).any(1)
+    return out
+
+
+def contact_parts(body, seam_rings: int = 3) -> dict:
+    """{"thighs": (left thigh, right thigh), "arm_torso": (upper arms, torso)} vertex masks (V,) bool: the
+    surfaces that touch in motion (the volume model's body-body contact, the limb clearance of retargeted
+    motion and the contact measure of the validation all use these).
+
+    A vertex belongs to the part of its largest skinning weight (the rig's canonical parts), left / right by
+    the sign of its rest x; vertices within `seam_rings` edges of the other part (the shoulder seam) are
+    left out of both, so only surfaces that meet by motion are compared."""
+    parts = np.asarray(joint_parts(body.joint_names))
+    part = parts[np.argmax(np.asarray(body.weights), axis=1)]
+    left = np.asarray(body.template)[:, 0] > 0
+    torso = np.isin(part, TORSO_PARTS)
+    pairs = {"thighs": ((part == "thigh") & left, (part == "thigh") & ~left),
+             "arm_torso": (part == "upper_arm", torso)}
+    out = {}
+    for name, (a, b) in pairs.items():
+        if a.any() and b.any():
+            out[name] = (a & ~_rings(body.faces, body.num_vertices, b, seam_rings),
+                         b & ~_rings(body.faces, body.num_vertices, a, seam_rings))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------
 # Painting
 
 

@@ -1,5 +1,5 @@
 """Motion input: BVH and AMASS (SMPL / SMPL+H / SMPL-X) readers, retargeting between rigs, resampling by
-time, filtering, mirroring.
+time, filtering, mirroring, limb clearance (arms and thighs out of a wider body, `clear_limbs`).
 
     clip = load_bvh(find_clip("09_10"))                         # BVHMotion, metres, Y up, 120 fps
     theta, trans, fps = retarget(clip, jsoft.body.default())    # (T, K, 3), (T, 3), 120.0
@@ -25,6 +25,7 @@ from jsoft.motion.amass import (
     z_up_to_y_up,
 )
 from jsoft.motion.bvh import CMU_UNIT, BVHMotion, forward_kinematics, global_transforms, load_bvh
+from jsoft.motion.clearance import clear_limbs
 from jsoft.motion.mirror import mirror, mirror_joint_map
 from jsoft.motion.resample import (
     PIPELINE_FPS,
@@ -57,4 +58,5 @@ __all__ = [
     "to_smpl24", "to_family", "body_family", "z_up_to_y_up", "CMU_UNIT", "PELVIS_APPROX", "PIPELINE_FPS",
     "FAMILY_JOINTS", "FPS_CORRECTIONS", "SHIPPED_CLIPS", "BVH_SUFFIXES", "CLIP_SUFFIXES", "clip_name", "clip_files",
     "clips_folder", "find_clip", "is_bvh", "is_shape_only", "motion_files", "read_motion", "load_for_body",
+    "clear_limbs",
 ]

@@ -10,8 +10,7 @@ stop_decay run a `VolumeSimulator` as it is, fat_sweep through `Batched` (it nee
   convergence           offsets with 2x iterations and 2x substeps against the configured run
   penetration_depth     how deep points sit behind a part of a closed surface (the contact measure)
   winding_number        inside / outside of a closed mesh (confirms penetration_depth's local test)
-  contact_parts         thigh / thigh and upper arm / torso vertex masks of a rig, seams excluded
-  contact_depths        their penetration depths on posed meshes
+  contact_depths        penetration depths between the parts of `regions.contact_parts` on posed meshes
 """
 from __future__ import annotations
 
@@ -19,7 +18,7 @@ import numpy as np
 
 from jsoft.body import hostmath
 from jsoft.body import regions as R
-from jsoft.body.geometry import incidence, neighbours
+from jsoft.body.geometry import incidence
 from jsoft.sim.core import GRAVITY
 from jsoft.sim.signals import fit_damped_oscillation
 from jsoft.sim.simulator import Job, collect
@@ -253,44 +252,20 @@ def _deepest(points, verts, faces, part, radius, table, normals, chunk: int = 16
     return 0.0
 
 
-def _rings(faces, num_vertices: int, mask, rings: int) -> np.ndarray:
-    """(V,) bool: the vertices within `rings` edges of a vertex in mask."""
-    idx, ok = neighbours(faces, num_vertices)
-    out = np.asarray(mask, bool).copy()
-    for _ in range(rings):
-        out = out | (out[idx] & ok).any(1)
-    return out
-
-
-def contact_parts(body, seam_rings: int = 3) -> dict:
-    """{"thighs": (left thigh, right thigh), "arm_torso": (upper arms, torso)} vertex masks (V,) bool.
-
-    A vertex belongs to the part of its largest skinning weight (the rig's canonical parts), left / right by
-    the sign of its rest x; vertices within `seam_rings` edges of the other part (the shoulder seam) are
-    left out of both, so only surfaces that meet by motion are compared."""
-    parts = np.asarray(R.joint_parts(body.joint_names))
-    part = parts[np.argmax(np.asarray(body.weights), axis=1)]
-    left = np.asarray(body.template)[:, 0] > 0
-    torso = np.isin(part, R.TORSO_PARTS)
-    pairs = {"thighs": ((part == "thigh") & left, (part == "thigh") & ~left),
-             "arm_torso": (part == "upper_arm", torso)}
-    out = {}
-    for name, (a, b) in pairs.items():
-        if a.any() and b.any():
-            out[name] = (a & ~_rings(body.faces, body.num_vertices, b, seam_rings),
-                         b & ~_rings(body.faces, body.num_vertices, a, seam_rings))
-    return out
-
-
-def contact_depths(verts, faces, parts: dict, radius: float = 0.08) -> dict:
+def contact_depths(verts, faces, parts: dict, surfaces: dict | None = None, radius: float = 0.08) -> dict:
     """{pair: (T,) deepest penetration per frame, m} of posed meshes verts (T, V, 3): each part's vertices
-    inside the other (both ways, the larger)."""
+    (`regions.contact_parts`, seams left out) inside the other's surface (both ways, the larger). surfaces:
+    the same pairs with the seams kept (`contact_parts(body, 0)`; default: parts). A surface without its
+    seam is wrong where the parts meet: beside the armpit the torso's side wall is within the seam rings,
+    and an arm against that wall reads as deep as the torso's front or back wall behind it."""
     faces = np.asarray(faces)
+    surfaces = parts if surfaces is None else surfaces
     table = incidence(faces.ravel(), np.shape(verts)[1])
     out = {name: np.zeros(len(verts)) for name in parts}
     for t, v in enumerate(np.asarray(verts, np.float64)):
         normals = hostmath.face_normals(v, faces)
         for name, (a, b) in parts.items():
-            out[name][t] = max(_deepest(v[a], v, faces, b, radius, table, normals),
-                               _deepest(v[b], v, faces, a, radius, table, normals))
+            sa, sb = surfaces[name]
+            out[name][t] = max(_deepest(v[a], v, faces, sb, radius, table, normals),
+                               _deepest(v[b], v, faces, sa, radius, table, normals))
     return out

@@ -441,7 +441,7 @@ def start_history(x, v, h: float):
     return x - h * v, v
 
 
-def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r, hold=None, past=None):
+def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r, hold=None, past=None, pre=None):
     """One implicit step (implicit Euler, or BDF2 with par.bdf2) of every sequence.
 
     x, v (n_f, 3, N) free positions / velocities; xk, xk_new (n_k, 3, N) kinematic positions at the start
@@ -449,7 +449,8 @@ def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r, hold=None, 
     a_ext (n_f, 3, N) external acceleration (gravity); r (T, 4, N) the tets' rotations (unit quaternions,
     the warm start);
     hold: None or the position constraints of `project`, applied after every global solve; past: with
-    par.bdf2, the previous step's (x, v) (None: `start_history`).
+    par.bdf2, the previous step's (x, v) (None: `start_history`); pre: None or a projection of the free
+    nodes applied after every global solve before `project` (body-body contact, `contact.push`).
     Returns (x+, v+, det F (T, N) at x+, rotations).
 
     BDF2 is the same minimisation with x, v replaced by (4 x - x_old) / 3, (4 v - v_old) / 3 and h by
@@ -489,7 +490,8 @@ def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r, hold=None, 
         rhs = b + force
         if par.limit and hold is not None:  # the limits' PD term: pull towards the projection of the iterate
             rhs = rhs + w_limit * project(xf, hold, pin=False)
-        x_hat = project(_solve(sys, rhs, xf, par.cg), hold, par.slack if par.limit and hold is not None else 1.0)
+        x_hat = _solve(sys, rhs, xf, par.cg)
+        x_hat = project(x_hat if pre is None else pre(x_hat), hold, par.slack if par.limit and hold is not None else 1.0)
         if rho <= 0:
             return x_hat, omega
         omega = jnp.where(k < par.delay, 1.0, jnp.where(k == par.delay, 2.0 / (2.0 - rho * rho),

@@ -15,15 +15,11 @@ Position constraints after every global solve (`pd.project`): inner-body contact
 half-way to its inner surface), a reach limit (|x - x^| <= reach x tissue depth) and, decided per frame
 from the skinning itself (interpolated over the substeps), a pin: the free nodes of a tet that LBS crushes
 in this frame's pose (a crease at a bent joint) follow their skinned place, with a ramp so the switch is
-smooth in time.
-
-Material from the tissue painting (`jsoft.sim.tissue`): a fat layer of thickness h as a shear layer has
-its fundamental mode at f = c_s / (4 h), c_s = sqrt(mu / rho), so each soft vertex's design frequency f and
-thickness h give mu = rho (4 h f)^2; lambda follows from Poisson's ratio. Units: metres, seconds, Pa.
+smooth in time. Before them, body-body contact (`jsoft.sim.volume.contact`): thigh / thigh and upper arm /
+torso skin pushed apart. The flesh of a shape, its material and the settings: `jsoft.sim.volume.flesh`.
 """
 from __future__ import annotations
 
-import dataclasses
 import functools
 from collections.abc import Iterator, Sequence
 from typing import NamedTuple
@@ -39,204 +35,8 @@ from jsoft.errors import InputError, NumericalError
 from jsoft.sim.core import GRAVITY
 from jsoft.sim.simulator import Chunk, Done, Job, SimResult, chunks_of, collect, lead_in_affines
 from jsoft.sim.tissue import TissueParams, tissue, with_base_layer
-from jsoft.sim.volume import pd, tets
-
-
-@dataclasses.dataclass(frozen=True)
-class VolumeConfig:
-    """Static settings (hashable: changing one recompiles).
-
-    layers: prism layers between skin and inner surface; substeps, iterations: implicit-Euler steps per
-    frame and PD iterations per step; poisson: nu (lambda = 2 mu nu / (1 - 2 nu)); density kg/m^3;
-    min_thickness: the flesh under stiff skin, m (kinematic there, but the tets keep the layer closed);
-    fold: thickness <= fold x the local convex curvature radius; repair: at most this fraction of the soft
-    vertices may be made kinematic because a tet under them is inverted or flat at rest (more is an
-    InputError); mass_damping alpha 1/s (15: zeta 0.24 at 5 Hz),
-    stiffness_damping beta s (0.002: zeta 0.03 at 5 Hz, 0.19 at 30 Hz; with BDF2 it damps the ringing of
-    the stiff volume modes, which made 2x iterations change the offsets 10-40 %, docs/measurements/volume.md):
-    Rayleigh, on the velocity relative to the skinning; gamma, chebyshev, polar, average:
-    see `pd.Params` (average = the F-bar volume term, which blew up on the default body: off); gravity:
-    the world-frame term about the rest-pose sag; burn_in: lead-in frames (the
-    motion's point reflection about frame 0, as in the surface model) dropped from the output; chunk:
-    frames per compiled scan call; modulus_scale: multiplies mu = rho (4 h f)^2 (calibration: a one-layer
-    region is not the infinite shear layer of that formula; 0.5 puts the measured free-decay frequencies,
-    5-8 Hz at 1, inside fem.md's 1.5-6 Hz band); max_speed: |v| above this (m/s) or a
-    non-finite value is a blow-up; reach: a free node stays within reach x its tissue depth of its skinned
-    place (`pd.project`; 0 = off); crease: per frame (linear in between), the free nodes of a tet whose
-    volume ratio under pure skinning falls below crease + 0.3 are pulled towards their skinned place,
-    fully at crease (0 = off);
-    contact: the inner-body contact constraint of `pd.project` (off: an ablation); limit: contact and reach
-    also as PD energy terms of weight limit x m / h^2 (`pd.Params.limit`; 0 = clamps only); cg: the global
-    step by this many conjugate-gradient iterations on the sparse matrix (`pd.Params.cg`; 0 = dense inverse);
-    base_thickness (m), base_freq (Hz): the thin layer under the skin outside the painted regions and off
-    head, hands and feet (`tissue.with_base_layer`; 0 = the painted regions only); integrator: "euler"
-    (implicit Euler) or "bdf2" (`pd.Params.bdf2`); shear_damping: `pd.Params.shear_damping`.
-    """
-
-    layers: int = 1
-    substeps: int = 1
-    iterations: int = 10
-    fps: float = 60.0
-    poisson: float = 0.45
-    modulus_scale: float = 0.5
-    density: float = 1000.0
-    min_thickness: float = 0.004
-    fold: float = 0.5
-    repair: float = 0.02
-    mass_damping: float = 15.0
-    stiffness_damping: float = 0.002
-    gamma: float = 1.0 / 3.0
-    chebyshev: float = 0.8
-    polar: int = 2
-    average: bool = False
-    gravity: bool = True
-    burn_in: int = 30
-    chunk: int = 60
-    max_speed: float = 30.0
-    reach: float = 1.0
-    crease: float = 0.5
-    contact: bool = True
-    limit: float = 0.0
-    cg: int = 5
-    base_thickness: float = 0.010
-    base_freq: float = 10.0
-    integrator: str = "bdf2"
-    shear_damping: bool = False
-
-    def __post_init__(self):
-        if self.integrator not in ("euler", "bdf2"):
-            raise ValueError(f"integrator {self.integrator!r}: use 'euler' or 'bdf2'")
-
-    def replace(self, **kw) -> VolumeConfig:
-        return dataclasses.replace(self, **kw)
-
-    def params(self) -> pd.Params:
-        return pd.Params(h=1.0 / (self.fps * self.substeps), iterations=self.iterations, alpha=self.mass_damping,
-                         beta=self.stiffness_damping, gamma=self.gamma, chebyshev=self.chebyshev,
-                         polar=self.polar, average=self.average, limit=self.limit, cg=self.cg,
-                         bdf2=self.integrator == "bdf2", shear_damping=self.shear_damping)
-
-
-# ---------------------------------------------------------------------------------------------------
-# Geometry and material of one shape
-
-
-class Layout(NamedTuple):
-    """Which nodes move, shared by every shape of a body (one compile): free (n,) bool per node of the
-    flesh numbering; keep (T,) bool tets with a free node; order (n,) solver order (free first);
-    repaired: soft vertices made kinematic because of a bad rest tet."""
-
-    free: np.ndarray
-    keep: np.ndarray
-    order: np.ndarray
-    repaired: int
-
-
-class Shape(NamedTuple):
-    """Per-shape arrays for the scan (jnp), S = 1 or one shape per sequence (`stack`, as in pd.System):
-    sys (pd.System); rest (n, 3, S) rest nodes in solver order; weights (n, K) skinning weights of each
-    node; skin (V,) solver index of each skin node; skin_free (V,) 1 where the skin vertex is simulated, 0
-    where it is kinematic; reach (n_f, S) the free nodes' displacement limit, m (`VolumeConfig.reach`); inner (n_f,) the index among the kinematic nodes of the inner-surface
-    node of each free node's vertex (the skinned normal and depth of the contact constraint)."""
-
-    sys: pd.System
-    rest: jax.Array
-    weights: jax.Array
-    skin: jax.Array
-    skin_free: jax.Array
-    reach: jax.Array
-    inner: jax.Array
-
-
-def thickness_of(params: TissueParams, config: VolumeConfig) -> np.ndarray:
-    return np.maximum(np.asarray(params.thickness, np.float64), config.min_thickness)
-
-
-def flesh_of(body, beta, params: TissueParams, config: VolumeConfig, name: str, rounds: int = 6) -> tets.Flesh:
-    """The flesh of shape beta. Where a tet comes out inverted or flat at rest (the inward offset folds
-    where neighbouring normals diverge, more so on heavy bodies with thicker tissue), the tissue under its
-    vertices is thinned by 0.7x per round (not below min_thickness), so the shapes of a dataset share the
-    mean shape's layout."""
-    rest = hostmath.shaped(body, beta)
-    normals = hostmath.vertex_normals(rest, body.faces)
-    h = thickness_of(params, config)
-    for _ in range(rounds):
-        flesh = tets.build(rest, normals, body.faces, h, config.layers, config.fold, name)
-        hit = np.zeros(len(h), bool)
-        hit[flesh.vertex[flesh.tets[~(tets.quality(flesh) > 0.02)]]] = True
-        hit &= flesh.thickness > config.min_thickness * 1.001
-        if not hit.any():
-            break
-        h = np.where(hit, np.maximum(0.7 * flesh.thickness, config.min_thickness), h)
-    return flesh
-
-
-def layout(fleshes: Sequence[tets.Flesh], soft, config: VolumeConfig, name: str) -> Layout:
-    """Free nodes (all but the inner layer, under soft vertices) and kept tets, one for every shape in
-    `fleshes` (the same mesh at several betas). Soft vertices under a tet that is inverted or flat at rest
-    in any of them become kinematic (at most `config.repair` of them, else InputError); creases are
-    handled per step (`_pin`)."""
-    soft = np.asarray(soft, bool).copy()
-    n_soft = max(int(soft.sum()), 1)
-    flesh = fleshes[0]
-    low = np.min([tets.quality(f) for f in fleshes], axis=0)
-    repaired = 0
-    for _ in range(8):
-        free = soft[flesh.vertex] & (flesh.layer < config.layers)
-        keep = free[flesh.tets].any(1)
-        bad = keep & ~(low > 0.02)
-        if not bad.any():
-            break
-        hit = np.unique(flesh.vertex[flesh.tets[bad]])
-        repaired += int(soft[hit].sum())
-        soft[hit] = False
-        if repaired > config.repair * n_soft:
-            for f in fleshes:
-                tets.check(f, keep, name)  # raises the one-line error naming the body and the fix
-    order = np.concatenate([np.flatnonzero(free), np.flatnonzero(~free)]).astype(np.int32)
-    return Layout(free, keep, order, repaired)
-
-
-def lame(flesh: tets.Flesh, params: TissueParams, lay: Layout, config: VolumeConfig):
-    """Per kept tet (mu, lambda), Pa: mu = rho (4 h f)^2 averaged over the tet's simulated skin vertices."""
-    f = np.asarray(params.freq, np.float64)
-    mu_v = config.modulus_scale * config.density * (4.0 * flesh.thickness * f) ** 2
-    vs = flesh.vertex[flesh.tets[lay.keep]]  # (T, 4); a kept tet has at least one simulated vertex
-    free = lay.free[vs]  # vertex i's skin node is node i
-    mu = np.where(free, mu_v[vs], 0.0).sum(1) / free.sum(1)
-    nu = config.poisson
-    return mu, 2.0 * mu * nu / (1.0 - 2.0 * nu)
-
-
-def shape_arrays(body, beta, params: TissueParams, lay: Layout, regions: Regions, config: VolumeConfig,
-                 name: str) -> Shape:
-    """The solver arrays of one shape (the dense global matrix is inverted here, once per shape)."""
-    flesh = flesh_of(body, beta, params, config, name)
-    tets.check(flesh, lay.keep, name)
-    inv = np.empty_like(lay.order)
-    inv[lay.order] = np.arange(len(lay.order), dtype=np.int32)
-    kept = inv[flesh.tets[lay.keep]]
-    mu, lam = lame(flesh, params, lay, config)
-    group = np.asarray(regions.label)[flesh.vertex[flesh.tets[lay.keep, 0]]]
-    sys = pd.build_system(flesh.nodes[lay.order], kept, int(lay.free.sum()), mu, lam, config.density,
-                          config.params(), group, len(regions.names))
-    weights = np.asarray(body.weights, np.float32)[flesh.vertex[lay.order]]
-    f32 = lambda a: jnp.asarray(np.asarray(a, np.float32))  # noqa: E731
-    depth = flesh.thickness[flesh.vertex[lay.order[: int(lay.free.sum())]]]
-    reach = config.reach * depth if config.reach > 0 else np.full(len(depth), 1e3)
-    inner = inv[flesh.vertex[lay.order[: len(depth)]] + config.layers * body.num_vertices] - len(depth)
-    return Shape(sys, f32(flesh.nodes[lay.order][..., None]), f32(weights), jnp.asarray(inv[: body.num_vertices]),
-                 f32(lay.free[: body.num_vertices]), f32(reach[:, None]), jnp.asarray(inner.astype(np.int32)))
-
-
-def stack(shapes: Sequence[Shape]) -> Shape:
-    """One Shape for a batch whose sequence j has shape shapes[j] (the same layout); a single distinct
-    shape stays unstacked (S = 1, the dense solve still applies)."""
-    if all(s is shapes[0] for s in shapes):
-        return shapes[0]
-    return shapes[0]._replace(sys=pd.stack([s.sys for s in shapes]),
-                              rest=jnp.concatenate([s.rest for s in shapes], -1),
-                              reach=jnp.concatenate([s.reach for s in shapes], -1))
+from jsoft.sim.volume import contact, pd
+from jsoft.sim.volume.flesh import Shape, VolumeConfig, flesh_of, layout, shape_arrays, stack
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -332,6 +132,7 @@ def _frame(cfg: VolumeConfig, shape: Shape, state: State, inputs):
     j_hat = _skinned_det(shape, xh)
     pin_new = _pin(cfg, shape, j_hat) if cfg.crease > 0 else state.pin
     xh_old = jnp.concatenate([state.xhat, state.xk])
+    partners = contact.frame_partners(shape.pairs, xh) if cfg.body_contact else None
     ag_old, ag_new = _gravity_frame(shape, nf, state.G, g), _gravity_frame(shape, nf, G, g)
 
     def substep(s, carry):
@@ -347,8 +148,9 @@ def _frame(cfg: VolumeConfig, shape: Shape, state: State, inputs):
         depth = jnp.sqrt(jnp.sum(axis * axis, axis=1))
         hold = (xhat_new, pin, shape.reach, axis / jnp.maximum(depth, 1e-9)[:, None, :],
                 depth if cfg.contact else jnp.full_like(depth, 1e3))
+        pre = None if partners is None else (lambda xf: contact.push(xf, xk_new, shape.pairs, partners, pin))
         x_new, v_new, _, rot = pd.step(shape.sys, par, x, v, xk, xk_new, (xhat_new - xhat) / h, a_ext, rot, hold,
-                                       (x_old, v_old))
+                                       (x_old, v_old), pre)
         return x_new, v_new, xk_new, xhat_new, rot, x, v
 
     x, v, xk, xhat, rot, x_old, v_old = jax.lax.fori_loop(
