@@ -247,14 +247,20 @@ def shared_transfer(run: Path, cfg: dict, body, rcfg: dict, k: int, soft_params=
     return new if k == 0 else recode(new, api.load(seed_dir(run, 0) / "soft_ae.msgpack")[0], soft_params)
 
 
-def variant_job(job: dict) -> float:
+def variant_job(job: dict) -> tuple[float, str | None]:
     """One regressor variant, trained from a plain job dict (run, cfg, overrides, out_dir, force, k, desc) with
-    seed 0's transferred sequences already on disk: what `run_jobs` sends to a worker. Returns seconds."""
+    seed 0's transferred sequences already on disk: what `run_jobs` sends to a worker. Returns (seconds, None),
+    or (seconds, the error's line) when its training diverged (no model is written for it)."""
+    from jsoft.errors import NumericalError
+
     cfg, run = job["cfg"], Path(job["run"])
     with Timer() as t:
-        train_regressor_variant(run, cfg, load_body(cfg), job["overrides"], Path(job["out_dir"]), force=job["force"],
-                                redo_transfer=False, k=job["k"], desc=job["desc"])
-    return t.s
+        try:
+            train_regressor_variant(run, cfg, load_body(cfg), job["overrides"], Path(job["out_dir"]),
+                                    force=job["force"], redo_transfer=False, k=job["k"], desc=job["desc"])
+        except NumericalError as err:
+            return t.s, str(err)
+    return t.s, None
 
 
 def transfer_job(job: dict) -> float:
@@ -268,7 +274,8 @@ def transfer_job(job: dict) -> float:
 def train_rows(run: Path, cfg: dict, rows: list[dict], force: bool, workers: int) -> dict:
     """Train regressor rows (dicts: name, overrides, out_dir, k) of a run, `workers` at a time: first seed 0's
     transferred sequences of every transfer setting the rows need (once each: every seed reads them,
-    `shared_transfer`), then the rows. Returns {"<name>_train_s": s, "transfer_s": s, "rows_s": s}."""
+    `shared_transfer`), then the rows. Returns {"<name>_train_s": s, "transfer_s": s, "rows_s": s, "failed":
+    {name: error}} (a row whose training diverged is named there and has no model; the others go on)."""
     import jax
     from jsoft.transfer import transfer_cache
 
@@ -291,8 +298,12 @@ def train_rows(run: Path, cfg: dict, rows: list[dict], force: bool, workers: int
         run_jobs(transfer_job, list(transfers.values()), workers)
     out["transfer_s"] = t.s
     with Timer() as t:
-        for job, seconds in zip(jobs, run_jobs(variant_job, jobs, workers)):
+        out["failed"] = {}
+        for job, (seconds, error) in zip(jobs, run_jobs(variant_job, jobs, workers)):
             out[f"{job['name']}_train_s"] = seconds
+            if error:
+                out["failed"][job["name"]] = error
+                print(f"{job['name']}: {error}; the row is left out", flush=True)
     out["rows_s"] = t.s
     return out
 

@@ -297,7 +297,9 @@ def write_report(run: Path, metrics: dict, renders: dict, claims: list[str]) -> 
              "test subjects on training motions; `new_both` test subjects on held-out motions.", "",
              "## Models", ""]
     lines += [f"- `{m}`: {LABELS[m]}" + (f" ({ev['paper_epochs']} epochs)" if m.startswith("paper") else "")
-              for m in ev["protocols"]["fitted"]["models"]] + ["", "## Claims", ""]
+              for m in ev["protocols"]["fitted"]["models"]]
+    lines += [f"- left out, its training diverged: `{name}`: {error}" for name, error in ev.get("failed_rows", {}).items()]
+    lines += ["", "## Claims", ""]
     lines += [f"- {c}" for c in claims] + [""]
     for name, what in PROTOCOLS.items():
         lines += protocol_section(name, what, ev["protocols"][name])
@@ -442,8 +444,12 @@ def run(args: argparse.Namespace) -> int:
                 rows.append({"name": f"{variant}_seed{k}", "overrides": over, "out_dir": path.parent, "k": k})
     print("eval: ", end="")
     timings.update(train_rows(run_dir, cfg, rows, args.force, e["workers"]))
+    failed = timings.pop("failed", {})
+    for variant in e["variants"]:
+        if not all(paths[variant, k].exists() for k in range(seeds)):  # its training diverged: left out
+            del models[variant]
     for k in range(seeds):
-        for variant in e["variants"]:
+        for variant in [v for v in e["variants"] if v in models]:
             params, _ = api.load(paths[variant, k])
             models[variant].append(regressor_model(params))
     if not distributed.is_main():  # the variants are trained on every process; one evaluates and writes
@@ -485,7 +491,8 @@ def run(args: argparse.Namespace) -> int:
             "paper_epochs": e["paper_epochs"], "splits": split_counts,
             "sweeps": [{k: s[k] for k in ("name", "best", "variants")} for s in sweeps],
             "speed_vs_beta1": curves, "speed_sequences": speed_names, "runtime_ms": runtime,
-            "dyna": dyna_reports, "groups": {k: len(v) for k, v in groups.items()}, "timings": timings}
+            "dyna": dyna_reports, "groups": {k: len(v) for k, v in groups.items()}, "timings": timings,
+            "failed_rows": failed}
     metrics = update_metrics(run_dir, "eval", part)
     claims = claims_of(protocols["fitted"], curves)
     write_report(run_dir, metrics, renders, claims)
