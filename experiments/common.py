@@ -254,13 +254,14 @@ def variant_job(job: dict) -> tuple[float, str | None]:
     from jsoft.errors import NumericalError
 
     cfg, run = job["cfg"], Path(job["run"])
+    error = None
     with Timer() as t:
         try:
             train_regressor_variant(run, cfg, load_body(cfg), job["overrides"], Path(job["out_dir"]),
                                     force=job["force"], redo_transfer=False, k=job["k"], desc=job["desc"])
         except NumericalError as err:
-            return t.s, str(err)
-    return t.s, None
+            error = str(err)
+    return t.s, error
 
 
 def transfer_job(job: dict) -> float:
