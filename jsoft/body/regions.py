@@ -88,9 +88,9 @@ def joint_parts(joint_names) -> tuple[str, ...]:
 # Parts that touch
 
 
-def _rings(faces, num_vertices: int, mask, rings: int) -> np.ndarray:
-    """(V,) bool: the vertices within `rings` edges of a vertex in mask."""
-    idx, ok = neighbours(faces, num_vertices)
+def _rings(table, mask, rings: int) -> np.ndarray:
+    """(V,) bool: the vertices within `rings` edges of a vertex in mask; table: `neighbours(faces, V)`."""
+    idx, ok = table
     out = np.asarray(mask, bool).copy()
     for _ in range(rings):
         out = out | (out[idx] & ok).any(1)
@@ -111,11 +111,11 @@ def contact_parts(body, seam_rings: int = 3) -> dict:
     torso = np.isin(part, TORSO_PARTS)
     pairs = {"thighs": ((part == "thigh") & left, (part == "thigh") & ~left),
              "arm_torso": (part == "upper_arm", torso)}
+    table = neighbours(body.faces, body.num_vertices)
     out = {}
     for name, (a, b) in pairs.items():
         if a.any() and b.any():
-            out[name] = (a & ~_rings(body.faces, body.num_vertices, b, seam_rings),
-                         b & ~_rings(body.faces, body.num_vertices, a, seam_rings))
+            out[name] = (a & ~_rings(table, b, seam_rings), b & ~_rings(table, a, seam_rings))
     return out
 
 

@@ -95,13 +95,12 @@ def clear_limbs(body, beta, theta, trans, fps: float, allowance: float = 0.005, 
     beta = np.zeros(body.num_betas) if beta is None else np.asarray(beta, np.float64)
     rest_j, rest_v = hostmath.joints(body, beta), hostmath.shaped(body, beta)
     rot = hostmath.rodrigues(theta)
-    g, p = hostmath.forward_kinematics(body.parents, rot, rest_j)
-    p = p + trans[:, None]
-    gk, tk = hostmath.joint_affines(body, beta, theta, trans)
+    g, tk = hostmath.joint_affines(body, beta, theta, trans)  # x = G v + t per joint
+    p = tk + np.einsum("tkij,kj->tki", g, rest_j)  # the posed joints (a joint's own rest point maps there)
     weights = np.asarray(body.weights, np.float64)
 
     def skinned(m):  # (T, P, 3) LBS of the vertices in mask m: blended affines (one matmul), applied
-        aff = (weights[m] @ np.concatenate([gk.reshape(t, -1, 9), tk], -1).transpose(1, 0, 2).reshape(len(gk[0]), -1))
+        aff = (weights[m] @ np.concatenate([g.reshape(t, -1, 9), tk], -1).transpose(1, 0, 2).reshape(len(g[0]), -1))
         aff = aff.reshape(-1, t, 12).transpose(1, 0, 2)
         return np.einsum("tpij,pj->tpi", aff[..., :9].reshape(t, -1, 3, 3), rest_v[m]) + aff[..., 9:]
 
