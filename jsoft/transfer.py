@@ -84,7 +84,8 @@ def train_regressor(records, settings: dict, seed: int, ckpt_dir: Path | None, e
     tc = TrainConfig(epochs=epochs, batch_size=batch,
                      learning_rate=settings["learning_rate"], clip_norm=settings["clip_norm"], seed=seed,
                      schedule="cosine", final_lr_scale=0.1, checkpoint_every=500,
-                     validate_every=max(steps // 16, 1) if validate else 0)
+                     validate_every=max(steps // 16, 1) if validate else 0,
+                     lr_scales=(("ar", float(settings["ar_learning_rate_scale"])),) if config.ar_order else ())
     return fit(regressor.loss, params, data, tc, ckpt_dir=ckpt_dir, resume=resume, desc=desc, mesh=mesh,
                validate=validate)
 

@@ -152,6 +152,14 @@ def test_loss_terms_match_hand_computation(untrained):
     np.testing.assert_allclose(aux["surf"], surf, rtol=1e-4)
     np.testing.assert_allclose(aux["norm"], norm, rtol=1e-3, atol=1e-7)
     np.testing.assert_allclose(total, surf + CFG.lambda_norm * norm, rtol=1e-4)
+    # normal_frames: the normal term of the first k samples only, the surface term of all of them
+    k = 16
+    part = np.mean(np.abs(1 - dots[:k]))
+    _, aux_k = jax.jit(functools.partial(soft_ae.loss, config=CFG._replace(normal_frames=k), faces=FACES))(
+        untrained, batch, None)
+    np.testing.assert_allclose(aux_k["surf"], surf, rtol=1e-4)
+    np.testing.assert_allclose(aux_k["norm"], part, rtol=1e-3, atol=1e-7)
+    assert abs(part - norm) > 1e-3 * norm  # the check above would fail on the whole batch's term
     # a perfect reconstruction has zero loss and a finite (zero) gradient of the Euclidean error
     g = jax.jit(jax.grad(soft_ae.surface_error))(batch["delta"], batch["delta"])
     assert np.all(np.isfinite(g)) and not np.any(g)

@@ -225,3 +225,28 @@ def test_config_validation_names_the_problem():
     train.check_config(train.TrainConfig(epochs=3, clip_norm=1.0))
     with pytest.raises(ConfigError, match="fewer than training.batch_size"):
         train.fit(loss_fn, _init(), {k: v[:8] for k, v in DATA.items()}, CFG, progress=False)
+
+
+def test_lr_scales_scale_one_group_and_resume_with_them(tmp_path):
+    # Adam's first update is -lr * g / (|g| + eps) per entry: lr_scales multiplies it for one group only.
+    cfg = train.TrainConfig(learning_rate=0.1, lr_scales=(("b", 0.25),))
+    params = _init()
+    grads = {"w": jnp.asarray([1.0, -2.0, 3.0, -4.0]), "b": jnp.asarray(5.0)}
+    opt = train.make_optimizer(cfg, 10)
+    updates, _ = opt.update(grads, opt.init(params), params)
+    np.testing.assert_allclose(updates["w"], -0.1 * np.sign(grads["w"]), rtol=1e-4)  # float32 bias correction
+    np.testing.assert_allclose(updates["b"], -0.025, rtol=1e-4)
+    # factor 0 freezes the group through a whole fit while the rest trains
+    frozen, _ = train.fit(loss_fn, _init(), DATA, CFG._replace(lr_scales=(("b", 0.0),), checkpoint_every=0),
+                          progress=False)
+    assert float(frozen["b"]) == 0.0 and np.abs(np.asarray(frozen["w"])).max() > 0.1
+    # the checkpoint's meta stores the pairs as lists; the same config resumes, another one is refused
+    run = CFG._replace(lr_scales=(("b", 0.5),), epochs=2)
+    train.fit(loss_fn, _init(), DATA, run, ckpt_dir=tmp_path, progress=False)
+    _, hist = train.fit(loss_fn, _init(), DATA, run._replace(epochs=3), ckpt_dir=tmp_path, progress=False)
+    assert hist["resumed_from"] is not None
+    with pytest.raises(ConfigError, match="lr_scales"):
+        train.fit(loss_fn, _init(), DATA, run._replace(epochs=3, lr_scales=(("b", 0.4),)), ckpt_dir=tmp_path,
+                  progress=False)
+    with pytest.raises(ConfigError, match="lr_scales"):
+        train.check_config(train.TrainConfig(lr_scales=(("b", -1.0),)))

@@ -20,6 +20,7 @@ DEFAULTS = {
         # Weight of the normal term against the surface term (the paper's 1000 suits its data's balance of
         # the two, not ours: docs/measurements/ae.md).
         "lambda_norm": 1.0,
+        "normal_frames": 32,  # L_norm on the first k frames of each shuffled batch (None: all; docs/measurements/ae.md)
         "epochs": 15,
         "batch_size": 256,
         "learning_rate": 1.0e-4,
@@ -144,6 +145,7 @@ def train_ae(deltas, subj, rests, faces, a: dict, latent: int, seed: int, ckpt: 
 
     config = soft_ae.SoftAEConfig(latent=latent, pca_dim=a["pca_dim_factor"] * latent, hidden=a["hidden"],
                                   units=a["units"], dropout=a["dropout"], lambda_norm=a["lambda_norm"],
+                                  normal_frames=a["normal_frames"],
                                   train_pca=a["train_pca"])
     batch = min(a["batch_size"], len(deltas))
     steps = a["epochs"] * (len(deltas) // batch)

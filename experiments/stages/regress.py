@@ -25,6 +25,9 @@ DEFAULTS = {
         "betas": 2,
         "transfer_per_subject": 6,  # transferred motions per subject (None = every one it did not perform)
         "ar_order": 4,  # past codes the linear autoregressive path reads (0: the paper's GRU alone)
+        # Adam's rate on that path, relative to learning_rate: it starts from its least-squares fit, and at the
+        # full rate every one of its coefficients moves by the rate in the first steps at once.
+        "ar_learning_rate_scale": 0.1,
     }
 }
 

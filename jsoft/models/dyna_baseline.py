@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jsoft.body.rotations import aa_to_matrix, matrix_to_aa
+from jsoft.chunks import framewise, pad_rows
 from jsoft.models import pca as pca_lib
 
 
@@ -26,13 +27,13 @@ def motion_inputs(theta, trans, fps: float):
     """
     theta = np.asarray(theta, np.float32)
     trans = np.asarray(trans, np.float32)
-    rot = np.asarray(aa_to_matrix(jnp.asarray(theta)))
+    rot = framewise(aa_to_matrix, theta, chunk=1024)  # one compile for every length (eager: ~50 per clip)
     vel = np.gradient(trans, 1.0 / fps, axis=0)
     acc = np.gradient(vel, 1.0 / fps, axis=0)
     root_t = np.swapaxes(rot[:, 0], -1, -2)
     lin = np.concatenate([np.einsum("tij,tj->ti", root_t, vel), np.einsum("tij,tj->ti", root_t, acc)], 1)
     rel = np.swapaxes(rot[:-1], -1, -2) @ rot[1:]
-    w = np.asarray(matrix_to_aa(jnp.asarray(rel))) * fps  # (T-1, K, 3)
+    w = framewise(matrix_to_aa, rel, chunk=1024) * fps  # (T-1, K, 3)
     w = np.concatenate([w[:1], w], 0)
     dw = np.gradient(w, 1.0 / fps, axis=0)
     return np.concatenate([lin, w.reshape(len(w), -1), dw.reshape(len(dw), -1)], 1).astype(np.float32)
@@ -79,14 +80,19 @@ def rollout_codes(params, x, phi, z_init=None):
     a1, a2, b, c = m("A1"), m("A2"), m("B"), m("c")
     latent = a1.shape[0]
     z0 = jnp.zeros(latent) if z_init is None else z_init
+    # Causal, so padding the end changes no earlier code: one compile per 256-frame length class.
+    t = int(np.shape(x)[0])
+    return _scan_codes(a1, a2, b, c, jnp.asarray(pad_rows(np.asarray(x), -(-t // 256) * 256)), z0)[:t]
 
+
+@jax.jit
+def _scan_codes(a1, a2, b, c, x, z0):
     def step(carry, xt):
         z1, z2 = carry
         z = a1 @ z1 + a2 @ z2 + b @ xt + c
         return (z, z1), z
 
-    _, zs = jax.lax.scan(step, (z0, z0), jnp.asarray(x))
-    return zs
+    return jax.lax.scan(step, (z0, z0), x)[1]
 
 
 def predict(params, theta, trans, fps: float, phi: float):

@@ -50,6 +50,9 @@ class SoftAEConfig(NamedTuple):
     dropout: float = 0.1  # on the residual units' hidden layers, training only
     lambda_norm: float = 1000.0
     train_pca: bool = True  # False freezes the PCA layers (the paper only says it initialises them)
+    # L_norm on the first k samples of each batch (None: all). Batches are shuffled, so it estimates the
+    # batch's mean without bias; the normals cost most of a CPU step, more than linearly in the batch.
+    normal_frames: int | None = None
 
     @property
     def width(self) -> int:
@@ -70,6 +73,8 @@ def check_config(config: SoftAEConfig) -> None:
         raise ConfigError(None, f"ae.dropout = {config.dropout}", "0 <= dropout < 1")
     if config.lambda_norm < 0:
         raise ConfigError(None, f"ae.lambda_norm = {config.lambda_norm}", "lambda_norm >= 0")
+    if config.normal_frames is not None and (isinstance(config.normal_frames, bool) or config.normal_frames < 1):
+        raise ConfigError(None, f"ae.normal_frames = {config.normal_frames!r}", "null or an integer >= 1")
 
 
 def init(key: Array, config: SoftAEConfig, pca_or_data: dict | Array) -> dict:
@@ -235,13 +240,16 @@ def loss(params: dict, batch: dict, key: Array | None, config: SoftAEConfig, fac
     """L_rec = L_surf + lambda_norm * L_norm on a batch -> (loss, {"surf", "norm"}).
 
     batch: {"delta": (B, V, 3) offsets, "rest": (B, V, 3) or (V, 3) rest vertices of each sample's
-    body}. `key` turns on dropout (config.dropout); use it with
+    body}; L_norm reads the first config.normal_frames samples only. `key` turns on dropout (config.dropout); use it with
     `functools.partial(loss, config=config, faces=faces)` as `jsoft.train.fit`'s loss_fn.
     """
-    delta = batch["delta"]
+    delta, rest = batch["delta"], batch["rest"]
     rec = reconstruct(params, delta, key=key, dropout=config.dropout, train_pca=config.train_pca)
     surf = surface_error(delta, rec)
-    norm = normal_error(batch["rest"], delta, rec, faces)
+    k = config.normal_frames
+    if k is not None and delta.ndim == 3 and delta.shape[0] > k:
+        delta, rec, rest = delta[:k], rec[:k], rest[:k] if rest.ndim == 3 else rest
+    norm = normal_error(rest, delta, rec, faces)
     return surf + config.lambda_norm * norm, {"surf": surf, "norm": norm}
 
 

@@ -40,14 +40,16 @@ def mean_error_mm(reconstruct, delta, chunk: int = 512) -> float:
 
 
 def train_autoencoder(train: Offsets, faces, pca, latent: int, steps: int, batch: int = 128, hidden: int = 256,
-                      units: int = 2, learning_rate: float = 1e-4, lambda_norm: float = 1.0, seed: int = 0):
+                      units: int = 2, learning_rate: float = 1e-4, lambda_norm: float = 1.0, seed: int = 0,
+                      normal_frames: int | None = 32):
     """(params, history) of a soft_ae of `latent` codes and 2 x latent PCA directions, started from `pca` (at
-    least that many components) and trained `steps` Adam steps (cosine decay to 0.1 x the rate)."""
+    least that many components) and trained `steps` Adam steps (cosine decay to 0.1 x the rate); the normal
+    term on `normal_frames` samples of each batch, as the ae stage's default."""
     from jsoft.models import soft_ae
     from jsoft.train import TrainConfig
 
     config = soft_ae.SoftAEConfig(latent=latent, pca_dim=2 * latent, hidden=hidden, units=units, dropout=0.1,
-                                  lambda_norm=lambda_norm, train_pca=True)
+                                  lambda_norm=lambda_norm, train_pca=True, normal_frames=normal_frames)
     batch = min(batch, len(train.delta))
     per_epoch = len(train.delta) // batch
     tc = TrainConfig(epochs=math.ceil(steps / per_epoch), batch_size=batch, learning_rate=learning_rate, seed=seed,

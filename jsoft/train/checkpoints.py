@@ -130,8 +130,11 @@ def _dtype(x: Any) -> np.dtype:
 
 
 def check_resume_config(config: TrainConfig, stored: dict, path: str) -> None:
-    diffs = [f"{k}={stored.get(k)!r} (now {v!r})" for k, v in config._asdict().items()
-             if k not in RESUME_FREE and stored.get(k) != v]
+    # msgpack gives lists for tuples; a field newer than the checkpoint was at its default then.
+    plain = lambda v: [plain(x) for x in v] if isinstance(v, (list, tuple)) else v  # noqa: E731
+    was = {k: plain(stored.get(k, TrainConfig._field_defaults[k])) for k in config._fields}
+    diffs = [f"{k}={was[k]!r} (now {v!r})" for k, v in config._asdict().items()
+             if k not in RESUME_FREE and was[k] != plain(v)]
     moving = config.schedule != "constant" and config.decay_steps is None
     if moving and stored.get("epochs") != config.epochs:
         diffs.append(f"epochs={stored.get('epochs')!r} (now {config.epochs!r}; the {config.schedule} schedule "

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 from typing import Any, NamedTuple
 
+import jax
 import numpy as np
 import optax
 
@@ -18,6 +19,8 @@ class TrainConfig(NamedTuple):
     warm-up from 0. cosine and linear end at learning_rate * final_lr_scale after `decay_steps`
     (default: all steps of the run); exponential multiplies the rate by final_lr_scale every
     `decay_steps`. clip_norm clips the global gradient norm; weight_decay > 0 switches to AdamW.
+    lr_scales: ((top-level param key, factor), ...) multiplies the updates of those params' subtrees, e.g.
+    (("ar", 0.1),) for a linear path fitted by least squares that training should only refine.
     checkpoint_every / validate_every are in steps (0 = only at the end).
     """
 
@@ -39,6 +42,7 @@ class TrainConfig(NamedTuple):
     checkpoint_every: int = 1000
     keep_checkpoints: int = 2
     validate_every: int = 0
+    lr_scales: tuple = ()
 
 
 # Fields that may change between a run and its resumption without changing its numbers.
@@ -88,6 +92,10 @@ def check_config(config: TrainConfig, where: str | None = None) -> None:
         bad("checkpoint_every" if config.checkpoint_every < 0 else "validate_every", "is negative", ">= 0")
     if config.keep_checkpoints < 1:
         bad("keep_checkpoints", "is less than 1", ">= 1")
+    if not isinstance(config.lr_scales, tuple) or not all(
+            isinstance(p, tuple) and len(p) == 2 and isinstance(p[0], str) and not isinstance(p[1], (bool, str))
+            and isinstance(p[1], (int, float, np.floating, np.integer)) and p[1] >= 0 for p in config.lr_scales):
+        bad("lr_scales", "is not a tuple of (param key, factor >= 0) pairs", '(("ar", 0.1),) or ()')
 
 
 class TrainResult(NamedTuple):
@@ -137,4 +145,15 @@ def make_optimizer(config: TrainConfig, total_steps: int | None = None) -> optax
         opt = optax.chain(optax.clip_by_global_norm(float(config.clip_norm)), opt)
     # One flat vector instead of one small update per leaf: the same numbers (Adam is elementwise),
     # less compile time and a faster step for models made of many small layers (docs/measurements/models.md).
-    return optax.flatten(opt)
+    opt = optax.flatten(opt)
+    for key, factor in config.lr_scales:
+        # Adam's steps do not depend on the gradient's scale, so a group's rate is set on its updates.
+        opt = optax.chain(opt, optax.masked(optax.scale(float(factor)), _mask_of(key)))
+    return opt
+
+
+def _mask_of(key: str):
+    """params -> the same tree with True on the leaves under top-level `key` (a missing key: all False)."""
+    def mask(params):
+        return {k: jax.tree_util.tree_map(lambda _: k == key, v) for k, v in params.items()}
+    return mask

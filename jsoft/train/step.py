@@ -48,7 +48,7 @@ def _make_step(loss_fn: LossFn, optimizer: optax.GradientTransformation, mesh=No
 
 _STEP_CACHE: dict = {}  # (loss_fn, optimiser settings, run length) -> compiled step; few entries
 _OPT_FIELDS = ("learning_rate", "schedule", "warmup_steps", "decay_steps", "final_lr_scale", "clip_norm",
-               "weight_decay", "b1", "b2", "eps")
+               "weight_decay", "b1", "b2", "eps", "lr_scales")
 
 
 def get_step(loss_fn: LossFn, config: TrainConfig, total: int | None, optimizer, mesh=None) -> Callable:
