@@ -5,7 +5,8 @@
   2 convergence     2x iterations and 2x substeps on a running clip; inverted tets and NaN in the dataset
   3 volume          per-region volume change of the engine's runs of dataset clips (total, and over LBS's)
   4 gravity         bent forward 90 degrees: the belly / breast rest-space sag
-  5 contact         thigh-thigh and upper arm-torso penetration on sampled dataset frames (simulated, LBS)
+  5 contact         thigh-thigh and upper arm-torso penetration on sampled dataset frames (simulated, LBS);
+                    breast-torso and belly-thigh reported beside them
   6 magnitudes      whole-body mean |Delta|, soft-region per-sequence max (running), still-vertex fraction
   7 spectra         free-decay frequency per soft region (root bump); the dataset's energy above 15 Hz
   8 fat             fat sweep phi -2 .. +2 (`jsoft.sim.checks.fat_sweep`)
@@ -156,11 +157,13 @@ def _dataset(run_dir, body, splits, regions, free, budget: Budget, fps: float) -
     from jsoft.data.names import subject_of
     from jsoft.data.store import read_truth
     from jsoft.sim.signals import band_fraction, motion_features, spectrum
-    from jsoft.body.regions import contact_parts
+    from jsoft.body.regions import contact_parts, tissue_contact_parts
     from jsoft.sim.volume.checks import contact_depths, skinned
 
     seq = splits["sequences"]
-    parts, surfaces = contact_parts(body), contact_parts(body, 0)
+    judged_pairs = list(contact_parts(body))  # fem.md's target 5; the tissue pairs are reported beside them
+    parts = {**contact_parts(body), **tissue_contact_parts(body)}
+    surfaces = {**contact_parts(body, 0), **tissue_contact_parts(body, 0)}
     stats = R.population_stats(body)
     soft = regions.label != regions.index(R.STIFF)
     rows, depth = [], {p: {"simulated": [], "lbs": []} for p in parts}
@@ -226,7 +229,7 @@ def _dataset(run_dir, body, splits, regions, free, budget: Budget, fps: float) -
     weights = np.array([r["frames"] for r in rows], np.float64)
     ds["energy_above_15hz"] = float(np.average([r["energy_above_15hz"] for r in rows], weights=weights))
     ds["spectrum"] = {"hz": grid.tolist(), "density": np.mean(density, 0).tolist() if density else []}
-    ds["contact"] = {"stride": budget.contact_stride, "pairs": {}}
+    ds["contact"] = {"stride": budget.contact_stride, "pairs": {}, "judged": judged_pairs}
     for pair, got in depth.items():
         out = {}
         for key, vals in got.items():
@@ -349,8 +352,8 @@ def _targets(ds, ctl) -> dict:
                                               max(vol["excess_volume_change"].values(), default=nan))}
     for region, r in grav["regions"].items():
         tgt[f"gravity_sag_mm_{region}"] = judged("gravity_sag_mm", r["sag_mm"])
-    for pair, r in ds["contact"]["pairs"].items():
-        tgt[f"penetration_mm_{pair}"] = judged("penetration_mm", r["simulated"]["max_mm"])
+    for pair in ds["contact"]["judged"]:
+        tgt[f"penetration_mm_{pair}"] = judged("penetration_mm", ds["contact"]["pairs"][pair]["simulated"]["max_mm"])
     tgt["whole_body_mean_mm"] = judged("whole_body_mean_mm", ds["whole_body_mean_mm"])
     tgt["running_soft_max_mm"] = judged("running_soft_max_mm", ds.get("running_soft_max", {}).get("median_mm", nan))
     tgt["still_vertex_fraction"] = judged("still_vertex_fraction", ds["still_vertex_fraction"])

@@ -176,3 +176,19 @@ def test_table_of_intervals_and_paired_wins():
     assert win[8]["win"] and win[8]["ci95"][1] < 0
     assert win[8]["difference"] == pytest.approx(((-0.1 * 600) + (-0.05 * 100 - 0.05 * 300 - 0.15 * 200)) / 1200)
     assert not win[16]["win"]
+
+
+def test_a_diverging_row_is_named_and_left_out_while_the_others_train(trained, tmp_path):
+    from experiments.common import train_rows
+    from experiments.config import load_config
+
+    run, config = trained
+    cfg = load_config(config)
+    rows = [{"name": "steady", "overrides": {"transfer": False}, "out_dir": tmp_path / "steady", "k": 0},
+            # a rate that sends the codes to infinity within a few steps: a real divergence, not a mock
+            {"name": "blowup", "overrides": {"transfer": False, "learning_rate": 1.0e8, "ar_learning_rate_scale": 1.0},
+             "out_dir": tmp_path / "blowup", "k": 0}]
+    out = train_rows(run, cfg, rows, force=True, workers=1)
+    assert list(out["failed"]) == ["blowup"] and "non-finite" in out["failed"]["blowup"]
+    assert (tmp_path / "steady" / "model.msgpack").exists() and not (tmp_path / "blowup" / "model.msgpack").exists()
+    assert out["steady_train_s"] > 0 and out["blowup_train_s"] > 0

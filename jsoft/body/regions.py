@@ -111,6 +111,24 @@ def contact_parts(body, seam_rings: int = 3) -> dict:
     torso = np.isin(part, TORSO_PARTS)
     pairs = {"thighs": ((part == "thigh") & left, (part == "thigh") & ~left),
              "arm_torso": (part == "upper_arm", torso)}
+    return _apart(body, pairs, seam_rings)
+
+
+def tissue_contact_parts(body, seam_rings: int = 3) -> dict:
+    """{"breast_torso": (breasts, belly and flanks), "belly_thigh": (belly, thighs)} vertex masks (V,) bool:
+    the soft regions that meet the body beneath them (a breast falling onto the abdomen, the belly onto
+    the thighs in deep flexion), from the mean shape's painting (`paint`), seams left out as in
+    `contact_parts`. Each side is one region or part, so the pair is judged by position, not by part."""
+    regions = paint(body)
+    parts = np.asarray(joint_parts(body.joint_names))
+    thigh = parts[np.argmax(np.asarray(body.weights), axis=1)] == "thigh"
+    belly, breasts = regions.mask("belly"), regions.mask("breasts")
+    pairs = {"breast_torso": (breasts, belly | regions.mask("flanks")), "belly_thigh": (belly, thigh)}
+    return _apart(body, pairs, seam_rings)
+
+
+def _apart(body, pairs: dict, seam_rings: int) -> dict:
+    """The (a, b) masks of pairs without the vertices within seam_rings edges of the other side."""
     table = neighbours(body.faces, body.num_vertices)
     out = {}
     for name, (a, b) in pairs.items():

@@ -52,7 +52,10 @@ class VolumeConfig:
     base_thickness (m), base_freq (Hz): the thin layer under the skin outside the painted regions and off
     head, hands and feet (`tissue.with_base_layer`; 0 = the painted regions only); integrator: "euler"
     (implicit Euler) or "bdf2" (`pd.Params.bdf2`); shear_damping: `pd.Params.shear_damping`; body_contact:
-    thigh / thigh and upper arm / torso contact (`jsoft.sim.volume.contact`).
+    thigh / thigh and upper arm / torso contact (`jsoft.sim.volume.contact`); tissue_contact: breast / torso and
+    belly / thigh contact too; contact_allowance: the rest pose's concave junctions act beyond their depth in
+    each shape's own rest pose instead of being barred on the mean shape's (tissue_contact needs it: a heavy
+    belly rests on the groin). Both are candidates, off by default (docs/measurements/volume.md).
     """
 
     layers: int = 1
@@ -85,8 +88,13 @@ class VolumeConfig:
     integrator: str = "bdf2"
     shear_damping: bool = True
     body_contact: bool = True
+    tissue_contact: bool = False
+    contact_allowance: bool = False
 
     def __post_init__(self):
+        if self.tissue_contact and not self.contact_allowance:
+            raise ValueError("tissue_contact needs contact_allowance (the mean shape's bar pushes a heavy body "
+                             "at rest)")
         if self.integrator not in ("euler", "bdf2"):
             raise ValueError(f"integrator {self.integrator!r}: use 'euler' or 'bdf2'")
 
@@ -121,7 +129,7 @@ class Shape(NamedTuple):
     node; skin (V,) solver index of each skin node; skin_free (V,) 1 where the skin vertex is simulated, 0
     where it is kinematic; reach (n_f, S) the free nodes' displacement limit, m (`VolumeConfig.reach`); inner (n_f,) the index among the kinematic nodes of the inner-surface
     node of each free node's vertex (the skinned normal and depth of the contact constraint); pairs: the
-    body-body contact candidates (`contact.Pairs`, the same for every shape)."""
+    body-body contact candidates (`contact.Pairs`; with contact_allowance, each shape its own)."""
 
     sys: pd.System
     rest: jax.Array
@@ -212,7 +220,9 @@ def shape_arrays(body, beta, params: TissueParams, lay: Layout, regions: Regions
     inner = inv[flesh.vertex[lay.order[: len(depth)]] + config.layers * body.num_vertices] - len(depth)
     return Shape(sys, f32(flesh.nodes[lay.order][..., None]), f32(weights), jnp.asarray(inv[: body.num_vertices]),
                  f32(lay.free[: body.num_vertices]), f32(reach[:, None]), jnp.asarray(inner.astype(np.int32)),
-                 contact.pairs_of(body, inv[: body.num_vertices]))
+                 contact.pairs_of(body, inv[: body.num_vertices],
+                                  flesh.nodes[: body.num_vertices] if config.contact_allowance else None,
+                                  tissue=config.tissue_contact, allowance=config.contact_allowance))
 
 
 def stack(shapes: Sequence[Shape]) -> Shape:
@@ -222,4 +232,5 @@ def stack(shapes: Sequence[Shape]) -> Shape:
         return shapes[0]
     return shapes[0]._replace(sys=pd.stack([s.sys for s in shapes]),
                               rest=jnp.concatenate([s.rest for s in shapes], -1),
-                              reach=jnp.concatenate([s.reach for s in shapes], -1))
+                              reach=jnp.concatenate([s.reach for s in shapes], -1),
+                              pairs=contact.stack([s.pairs for s in shapes]))
