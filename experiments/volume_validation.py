@@ -161,8 +161,9 @@ def _dataset(run_dir, body, splits, regions, free, budget: Budget, fps: float) -
     from jsoft.sim.volume.checks import contact_depths, skinned
 
     seq = splits["sequences"]
-    judged_pairs = list(contact_parts(body))  # fem.md's target 5; the tissue pairs are reported beside them
-    parts = {**contact_parts(body), **tissue_contact_parts(body)}
+    judged = contact_parts(body)  # fem.md's target 5; the tissue pairs are reported beside them
+    judged_pairs = list(judged)
+    parts = {**judged, **tissue_contact_parts(body)}
     surfaces = {**contact_parts(body, 0), **tissue_contact_parts(body, 0)}
     stats = R.population_stats(body)
     soft = regions.label != regions.index(R.STIFF)

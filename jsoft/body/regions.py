@@ -105,8 +105,7 @@ def contact_parts(body, seam_rings: int = 3) -> dict:
     A vertex belongs to the part of its largest skinning weight (the rig's canonical parts), left / right by
     the sign of its rest x; vertices within `seam_rings` edges of the other part (the shoulder seam) are
     left out of both, so only surfaces that meet by motion are compared."""
-    parts = np.asarray(joint_parts(body.joint_names))
-    part = parts[np.argmax(np.asarray(body.weights), axis=1)]
+    part = _vertex_parts(body)
     left = np.asarray(body.template)[:, 0] > 0
     torso = np.isin(part, TORSO_PARTS)
     pairs = {"thighs": ((part == "thigh") & left, (part == "thigh") & ~left),
@@ -120,11 +119,15 @@ def tissue_contact_parts(body, seam_rings: int = 3) -> dict:
     the thighs in deep flexion), from the mean shape's painting (`paint`), seams left out as in
     `contact_parts`. Each side is one region or part, so the pair is judged by position, not by part."""
     regions = paint(body)
-    parts = np.asarray(joint_parts(body.joint_names))
-    thigh = parts[np.argmax(np.asarray(body.weights), axis=1)] == "thigh"
+    thigh = _vertex_parts(body) == "thigh"
     belly, breasts = regions.mask("belly"), regions.mask("breasts")
     pairs = {"breast_torso": (breasts, belly | regions.mask("flanks")), "belly_thigh": (belly, thigh)}
     return _apart(body, pairs, seam_rings)
+
+
+def _vertex_parts(body) -> np.ndarray:
+    """(V,) the canonical part of each vertex: its largest skinning weight's joint's (`joint_parts`)."""
+    return np.asarray(joint_parts(body.joint_names))[np.argmax(np.asarray(body.weights), axis=1)]
 
 
 def _apart(body, pairs: dict, seam_rings: int) -> dict:
