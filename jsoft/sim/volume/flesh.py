@@ -40,10 +40,11 @@ class VolumeConfig:
     the world-frame term about the rest-pose sag; burn_in: lead-in frames (the
     motion's point reflection about frame 0, as in the surface model) dropped from the output; chunk:
     frames per compiled scan call; modulus_scale: multiplies mu = rho (4 h f)^2 (calibration: a one-layer
-    region is not the infinite shear layer of that formula; 0.5 puts the measured free-decay frequencies,
-    5-8 Hz at 1, inside fem.md's 1.5-6 Hz band); max_speed: |v| above this (m/s) or a
+    region is not the infinite shear layer of that formula; 0.35 puts the measured free-decay frequencies,
+    5-8 Hz at 1, inside fem.md's 1.5-6 Hz band with the tight reach); max_speed: |v| above this (m/s) or a
     non-finite value is a blow-up; reach: a free node stays within reach x its tissue depth of its skinned
-    place (`pd.project`; 0 = off); crease: per frame (linear in between), the free nodes of a tet whose
+    place (`pd.project`; 0 = off; above about 0.6 the nodes in the folds are locally unstable and the
+    bent still body drifts, docs/measurements/volume.md); crease: per frame (linear in between), the free nodes of a tet whose
     volume ratio under pure skinning falls below crease + 0.3 are pulled towards their skinned place,
     fully at crease (0 = off);
     contact: the inner-body contact constraint of `pd.project` (off: an ablation); limit: contact and reach
@@ -63,7 +64,7 @@ class VolumeConfig:
     iterations: int = 10
     fps: float = 60.0
     poisson: float = 0.45
-    modulus_scale: float = 0.5
+    modulus_scale: float = 0.35
     density: float = 1000.0
     min_thickness: float = 0.004
     fold: float = 0.5
@@ -78,7 +79,7 @@ class VolumeConfig:
     burn_in: int = 30
     chunk: int = 60
     max_speed: float = 30.0
-    reach: float = 1.0
+    reach: float = 0.5
     crease: float = 0.5
     contact: bool = True
     limit: float = 0.0
