@@ -162,9 +162,8 @@ def _dataset(run_dir, body, splits, regions, free, budget: Budget, fps: float) -
 
     seq = splits["sequences"]
     judged = contact_parts(body)  # fem.md's target 5; the tissue pairs are reported beside them
-    judged_pairs = list(judged)
-    parts = {**judged, **tissue_contact_parts(body)}
-    surfaces = {**contact_parts(body, 0), **tissue_contact_parts(body, 0)}
+    parts = {**judged, **tissue_contact_parts(body, regions=regions)}
+    surfaces = {**contact_parts(body, 0), **tissue_contact_parts(body, 0, regions)}
     stats = R.population_stats(body)
     soft = regions.label != regions.index(R.STIFF)
     rows, depth = [], {p: {"simulated": [], "lbs": []} for p in parts}
@@ -230,7 +229,7 @@ def _dataset(run_dir, body, splits, regions, free, budget: Budget, fps: float) -
     weights = np.array([r["frames"] for r in rows], np.float64)
     ds["energy_above_15hz"] = float(np.average([r["energy_above_15hz"] for r in rows], weights=weights))
     ds["spectrum"] = {"hz": grid.tolist(), "density": np.mean(density, 0).tolist() if density else []}
-    ds["contact"] = {"stride": budget.contact_stride, "pairs": {}, "judged": judged_pairs}
+    ds["contact"] = {"stride": budget.contact_stride, "pairs": {}, "judged": list(judged)}
     for pair, got in depth.items():
         out = {}
         for key, vals in got.items():

@@ -113,12 +113,13 @@ def contact_parts(body, seam_rings: int = 3) -> dict:
     return _apart(body, pairs, seam_rings)
 
 
-def tissue_contact_parts(body, seam_rings: int = 3) -> dict:
+def tissue_contact_parts(body, seam_rings: int = 3, regions: Regions | None = None) -> dict:
     """{"breast_torso": (breasts, belly and flanks), "belly_thigh": (belly, thighs)} vertex masks (V,) bool:
     the soft regions that meet the body beneath them (a breast falling onto the abdomen, the belly onto
-    the thighs in deep flexion), from the mean shape's painting (`paint`), seams left out as in
-    `contact_parts`. Each side is one region or part, so the pair is judged by position, not by part."""
-    regions = paint(body)
+    the thighs in deep flexion), from `regions` (default: the mean shape's painting, `paint`), seams left
+    out as in `contact_parts`. Each side is one region or part, so the pair is judged by position, not by
+    part."""
+    regions = paint(body) if regions is None else regions
     thigh = _vertex_parts(body) == "thigh"
     belly, breasts = regions.mask("belly"), regions.mask("breasts")
     pairs = {"breast_torso": (breasts, belly | regions.mask("flanks")), "belly_thigh": (belly, thigh)}

@@ -27,7 +27,7 @@ import numpy as np
 
 from jsoft.body import hostmath
 from jsoft.body.geometry import vertex_normals
-from jsoft.body.regions import contact_parts, tissue_contact_parts
+from jsoft.body.regions import contact_parts, paint, tissue_contact_parts
 
 
 class Pairs(NamedTuple):
@@ -43,18 +43,22 @@ class Pairs(NamedTuple):
     allow: tuple
 
 
-def pairs_of(body, skin, rest=None, gate: float = 0.08, tissue: bool = False, allowance: bool = False) -> Pairs:
+def pairs_of(body, skin, rest=None, gate: float = 0.08, tissue: bool = False, allowance: bool = False,
+             regions=None) -> Pairs:
     """The thigh / thigh and upper arm / torso pairs of `body` (and with tissue the breast / torso and
     belly / thigh pairs, `regions.tissue_contact_parts`), both ways, probes without the seam between the
     parts and surfaces with it (`checks.contact_depths` says why); skin (V,) solver indices; rest (V, 3)
     the rest skin the plane test is read on (default: the body's template). A pair within the gate that
-    the test finds behind the plane there is barred, or with allowance allowed that depth."""
+    the test finds behind the plane there is barred, or with allowance allowed that depth; regions: the
+    painting the tissue pairs come from (default `regions.paint(body)`)."""
     rest = np.asarray(body.template if rest is None else rest, np.float64)
     normals = hostmath.vertex_normals(rest, body.faces)
     probe, surface, allow = [], [], []
     apart, full = contact_parts(body), contact_parts(body, 0)
     if tissue:
-        apart, full = {**apart, **tissue_contact_parts(body)}, {**full, **tissue_contact_parts(body, 0)}
+        regions = paint(body) if regions is None else regions  # painted once for both seam settings
+        apart = {**apart, **tissue_contact_parts(body, regions=regions)}
+        full = {**full, **tissue_contact_parts(body, 0, regions)}
     for name, (a, b) in apart.items():
         for p, q in ((a, full[name][1]), (b, full[name][0])):
             ip, iq = np.flatnonzero(p), np.flatnonzero(q)

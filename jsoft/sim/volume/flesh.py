@@ -44,9 +44,9 @@ class VolumeConfig:
     5-8 Hz at 1, inside fem.md's 1.5-6 Hz band with the tight reach); max_speed: |v| above this (m/s) or a
     non-finite value is a blow-up; reach: a free node stays within reach x its tissue depth of its skinned
     place (`pd.project`; 0 = off; above about 0.6 the nodes in the folds are locally unstable and the
-    bent still body drifts, docs/measurements/volume.md); crease: per frame (linear in between), the free nodes of a tet whose
-    volume ratio under pure skinning falls below crease + 0.3 are pulled towards their skinned place,
-    fully at crease (0 = off);
+    bent still body drifts, docs/measurements/volume.md); crease: per frame (linear in between), the free
+    nodes of a tet whose volume ratio under pure skinning falls below crease + 0.3 are pulled towards their
+    skinned place, fully at crease (0 = off);
     contact: the inner-body contact constraint of `pd.project` (off: an ablation); limit: contact and reach
     also as PD energy terms of weight limit x m / h^2 (`pd.Params.limit`; 0 = clamps only); cg: the global
     step by this many conjugate-gradient iterations on the sparse matrix (`pd.Params.cg`; 0 = dense inverse);
@@ -223,7 +223,8 @@ def shape_arrays(body, beta, params: TissueParams, lay: Layout, regions: Regions
                  f32(lay.free[: body.num_vertices]), f32(reach[:, None]), jnp.asarray(inner.astype(np.int32)),
                  contact.pairs_of(body, inv[: body.num_vertices],
                                   flesh.nodes[: body.num_vertices] if config.contact_allowance else None,
-                                  tissue=config.tissue_contact, allowance=config.contact_allowance))
+                                  tissue=config.tissue_contact, allowance=config.contact_allowance,
+                                  regions=regions))
 
 
 def stack(shapes: Sequence[Shape]) -> Shape:
