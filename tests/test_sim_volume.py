@@ -52,7 +52,7 @@ def run(sys, par, x, xk, steps, a_ext=None, v=None):
         a = jnp.broadcast_to(jnp.asarray(a_ext, jnp.float32)[None, :, None], x.shape)
     r = pd.start_rotation(pd.deformation(jnp.concatenate([x, xk])[sys.tets], sys.grad))
     for _ in range(steps):
-        x, v, j, r = step(sys, par, x, v, xk, xk, jnp.zeros_like(x), a, r)
+        x, v, j, r, _ = step(sys, par, x, v, xk, xk, jnp.zeros_like(x), a, r)
     return np.asarray(x[..., 0]), np.asarray(v[..., 0]), np.asarray(j[:, 0])
 
 
@@ -148,8 +148,7 @@ def test_bdf2_is_closer_to_the_fine_solution_and_converges_faster_than_implicit_
         r = pd.start_rotation(pd.deformation(jnp.concatenate([x, k])[sys.tets], sys.grad))
         out = []
         for i in range(frames * round(1 / (fps * h))):
-            x_new, v_new, _, r = step(sys, par, x, v, k, k, zero, zero, r, None, past)
-            past, x, v = (x, v), x_new, v_new
+            x, v, _, r, past = step(sys, par, x, v, k, k, zero, zero, r, None, past)
             if (i + 1) % round(1 / (fps * h)) == 0:
                 out.append(np.asarray(x[..., 0], np.float64))
         return np.stack(out)
@@ -187,8 +186,7 @@ def test_shear_damping_damps_a_shear_mode_far_less_than_damping_through_the_pd_m
         r = pd.start_rotation(pd.deformation(jnp.concatenate([x, k])[sys.tets], sys.grad))
         out = []
         for i in range(frames * every):
-            x_new, v_new, _, r = step(sys, par, x, v, k, k, zero, zero, r, None, past)
-            past, x, v = (x, v), x_new, v_new
+            x, v, _, r, past = step(sys, par, x, v, k, k, zero, zero, r, None, past)
             if (i + 1) % every == 0:
                 out.append(float(np.asarray(x[:nv, 0, 0]).mean()))
         out = np.asarray(out)
@@ -219,6 +217,80 @@ def test_squash_keeps_volume_at_poisson_049():
         change[nu] = abs(float(np.sum(np.asarray(sys.volume)[:, 0] * j) / np.sum(np.asarray(sys.volume)) - 1.0))
     assert change[0.49] < 0.02
     assert change[0.49] < 0.3 * change[0.0]
+
+
+def test_volume_energy_force_is_the_gradient_of_its_energy_and_the_scaling_target_is_not_conservative():
+    """The volume term's force G^T w_v (F - P(F)) on a sheared block (all nodes free, shear weights zeroed).
+    volume_energy: equal to -grad of sum_t lambda V_t (J_t - 1)^2 / 2 by autodiff (an independent
+    computation), so its Jacobian is symmetric. The scaling target F J^-1/3: the same force to first order
+    at rest, but its Jacobian is not symmetric where the tets shear, so it is no energy's gradient (what
+    let the fold nodes of the default body move without any input, docs/measurements/volume.md)."""
+    nodes, t, _ = block(layers=1, n=2)
+    rng = np.random.default_rng(3)
+    x0 = nodes @ np.array([[1.0, 0.35, 0.0], [0.0, 0.9, 0.2], [0.1, 0.0, 1.05]]) + 0.004 * rng.normal(size=nodes.shape)
+
+    def force_of(par):
+        sys, _ = system(nodes, t, len(nodes))
+        sys = sys._replace(w_shear=jnp.zeros_like(sys.w_shear))
+        r = pd.start_rotation(pd.deformation(jnp.asarray(x0[t][..., None], jnp.float32), sys.grad))
+        r = [r[:, i] for i in range(4)]
+
+        def force(x):  # (n * 3,) -> (n * 3,): G^T w_v P(F) - G^T w_v F
+            xa = x.reshape(-1, 3, 1)
+            q, _, _ = pd.local_targets(sys, par, xa, r)
+            f = pd.deformation(xa[sys.tets], sys.grad) * sys.w_volume[:, None, None]
+            return (pd.node_forces(sys, q) - pd.node_forces(sys, f)).reshape(-1)
+        return sys, force
+
+    x = jnp.asarray(x0.reshape(-1), jnp.float32)
+    sys, force = force_of(pd.Params(h=1 / 60, volume_energy=True))
+    lam_v = np.asarray(sys.w_volume[:, 0]) * pd.Params(h=1 / 60).gamma  # lambda V per tet
+
+    def energy(x):
+        j = pd.det3(pd.deformation(x.reshape(-1, 3, 1)[sys.tets], sys.grad))[:, 0]
+        return 0.5 * jnp.sum(lam_v * (j - 1.0) ** 2)
+
+    j = np.asarray(pd.det3(pd.deformation(x.reshape(-1, 3, 1)[sys.tets], sys.grad)))
+    assert np.abs(j - 1.0).max() > 0.05 and (j > 0.2).all()  # deformed, inside the clip
+    f = np.asarray(force(x))
+    np.testing.assert_allclose(f, -np.asarray(jax.grad(energy)(x)), rtol=2e-3, atol=2e-3 * np.abs(f).max())
+    asym = lambda m: float(np.abs(m - m.T).max() / np.abs(m).max())  # noqa: E731
+    assert asym(np.asarray(jax.jacfwd(force)(x))) < 1e-4
+    _, scaling = force_of(pd.Params(h=1 / 60))
+    assert asym(np.asarray(jax.jacfwd(scaling)(x))) > 0.01
+
+
+def test_restart_gives_a_constrained_node_implicit_eulers_velocity_and_a_fresh_history():
+    """BDF2 with restart: a node that the reach limit stops leaves the step with (x+ - x) / h and the
+    constant-velocity history (x+ - h v+, v+); an unconstrained node keeps BDF2's velocity and its history
+    (x, v). Checked against the same step without restart (same x+)."""
+    nodes, t, nv = block(layers=1, n=1)
+    free = np.arange(len(nodes)) < nv  # the top layer moves, the bottom holds it
+    order = np.concatenate([np.flatnonzero(free), np.flatnonzero(~free)])
+    inv = np.argsort(order)
+    n_f = int(free.sum())
+    x = jnp.asarray(nodes[order][:n_f, :, None], jnp.float32)
+    k = jnp.asarray(nodes[order][n_f:, :, None], jnp.float32)
+    v = jnp.zeros_like(x).at[0, 0].set(2.0)  # node 0 flies off sideways at 2 m/s
+    reach = jnp.asarray(np.where(np.arange(n_f) == 0, 0.01, 1.0)[:, None], jnp.float32)  # only node 0 is held
+    normal = jnp.zeros_like(x).at[:, 1].set(1.0)
+    hold = (x, jnp.zeros((n_f, 1)), reach, normal, jnp.full((n_f, 1), 1.0))
+    past = (x - 0.002, v * 0.5)
+    zero = jnp.zeros_like(x)
+    out = {}
+    for restart in (False, True):
+        sys, par = system(nodes[order], inv[t], n_f, h=1 / 60, iterations=10, bdf2=True, restart=restart)
+        r = pd.start_rotation(pd.deformation(jnp.concatenate([x, k])[sys.tets], sys.grad))
+        out[restart] = [np.asarray(a) for a in jax.tree.leaves(step(sys, par, x, v, k, k, zero, zero, r, hold, past))]
+    (x0, v0, *_, ho0, hv0), (x1, v1, *_, ho1, hv1) = out[False], out[True]
+    np.testing.assert_allclose(x1, x0, atol=1e-7)
+    assert abs(np.linalg.norm(x1[0, :, 0] - np.asarray(x)[0, :, 0]) - 0.01) < 1e-6  # node 0 at its limit
+    h = 1 / 60
+    np.testing.assert_allclose(v1[0], (x1[0] - np.asarray(x)[0]) / h, rtol=1e-5)
+    np.testing.assert_allclose(hv1[0], v1[0]), np.testing.assert_allclose(ho1[0], x1[0] - h * v1[0], atol=1e-7)
+    assert np.abs(v0[0] - v1[0]).max() > 0.1  # BDF2's own velocity there differs
+    np.testing.assert_allclose(v1[1:], v0[1:]), np.testing.assert_allclose(ho1[1:], np.asarray(x)[1:])
+    np.testing.assert_allclose(hv1[1:], np.asarray(v)[1:]), np.testing.assert_allclose(ho0, np.asarray(x))
 
 
 def gentle_motion(body, frames=90, fps=60.0):

@@ -52,7 +52,7 @@ class VolumeConfig:
     step by this many conjugate-gradient iterations on the sparse matrix (`pd.Params.cg`; 0 = dense inverse);
     base_thickness (m), base_freq (Hz): the thin layer under the skin outside the painted regions and off
     head, hands and feet (`tissue.with_base_layer`; 0 = the painted regions only); integrator: "euler"
-    (implicit Euler) or "bdf2" (`pd.Params.bdf2`); shear_damping: `pd.Params.shear_damping`; body_contact:
+    (implicit Euler) or "bdf2" (`pd.Params.bdf2`); shear_damping, restart, volume_energy: `pd.Params`; body_contact:
     thigh / thigh and upper arm / torso contact (`jsoft.sim.volume.contact`); tissue_contact: breast / torso and
     belly / thigh contact too; contact_allowance: the rest pose's concave junctions act beyond their depth in
     each shape's own rest pose instead of being barred on the mean shape's (tissue_contact needs it: a heavy
@@ -91,6 +91,8 @@ class VolumeConfig:
     body_contact: bool = True
     tissue_contact: bool = False
     contact_allowance: bool = False
+    restart: bool = False
+    volume_energy: bool = False
 
     def __post_init__(self):
         if self.tissue_contact and not self.contact_allowance:
@@ -106,7 +108,8 @@ class VolumeConfig:
         return pd.Params(h=1.0 / (self.fps * self.substeps), iterations=self.iterations, alpha=self.mass_damping,
                          beta=self.stiffness_damping, gamma=self.gamma, chebyshev=self.chebyshev,
                          polar=self.polar, average=self.average, limit=self.limit, cg=self.cg,
-                         bdf2=self.integrator == "bdf2", shear_damping=self.shear_damping)
+                         bdf2=self.integrator == "bdf2", shear_damping=self.shear_damping, restart=self.restart,
+                         volume_energy=self.volume_energy)
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -53,7 +53,14 @@ class Params(NamedTuple):
     h = 1/60 s with zeta ~0.26 of its own, more than the Rayleigh term); shear_damping: the stiffness
     damping beta acts through the shear weights' matrix alone instead of L (whose volume weights, 13.5x
     the shear weights at Poisson 0.45, resist shear too: through L the default's beta over-damps the
-    body's shear modes, measured in docs/measurements/volume.md)."""
+    body's shear modes, measured in docs/measurements/volume.md); restart: with bdf2, a node that the
+    constraints moved in the step (`project` or `pre`) leaves it with implicit Euler's velocity (x+ - x) / h
+    and a history restarted at that velocity (BDF2's two-step velocity across the kink of a projection
+    damps the motion and does not converge in h; measured in docs/measurements/volume.md); volume_energy:
+    the volume term's target is F - gamma (J - 1) cof F (J clipped to [0.2, 5]), so its force lambda V (J - 1)
+    dJ/dF is the gradient of lambda V (J - 1)^2 / 2, instead of the scaling F J^-gamma, which is not the
+    closest point on det = 1: its force is no energy's gradient where a tet shears (F not a scaled rotation)
+    and can feed a motion energy (same force to first order at rest)."""
 
     h: float
     iterations: int = 10
@@ -69,6 +76,8 @@ class Params(NamedTuple):
     cg: int = 0
     bdf2: bool = False
     shear_damping: bool = False
+    restart: bool = False
+    volume_energy: bool = False
 
     @property
     def h_solve(self) -> float:
@@ -410,10 +419,16 @@ def local_targets(sys: System, par: Params, x_all, r, live=None):
     p = _refine(f, r, par.polar, live)
     j = _det(f)
     j_bar = jnp.mean(node_average(sys, j)[sys.tets], axis=1) if par.average else j  # (T, N)
-    scale, j_bar = fence((jnp.clip(j_bar, 0.2, 5.0) ** (-par.gamma), j_bar), live)
-    ok = j_bar > 0.2
     rr = quat_rows(p)  # a few products per entry from the fenced quaternion
     ws, wv = sys.w_shear, sys.w_volume
+    if par.volume_energy:  # F - gamma g(J) cof F, g = clip(J, 0.2, 5) - 1: the force is lambda V g(J) dJ/dF
+        g, j_bar = fence((par.gamma * (jnp.clip(j_bar, 0.2, 5.0) - 1.0), j_bar), live)
+        cof = [[f[(a + 1) % 3][(b + 1) % 3] * f[(a + 2) % 3][(b + 2) % 3]
+                - f[(a + 1) % 3][(b + 2) % 3] * f[(a + 2) % 3][(b + 1) % 3] for b in range(3)] for a in range(3)]
+        q = [[ws * rr[a][b] + wv * (f[a][b] - g * cof[a][b]) for b in range(3)] for a in range(3)]
+        return q, j, p
+    scale, j_bar = fence((jnp.clip(j_bar, 0.2, 5.0) ** (-par.gamma), j_bar), live)
+    ok = j_bar > 0.2
     q = [[ws * rr[a][b] + wv * jnp.where(ok, f[a][b] * scale, rr[a][b]) for b in range(3)] for a in range(3)]
     return q, j, p
 
@@ -436,6 +451,9 @@ def project(x, hold, slack: float = 1.0, pin: bool = True):
     return target + d * (1.0 - weight[:, None, :]) if pin else target + d
 
 
+RESTART_TOL = 1e-6  # m: a constraint that moved a node by more than this restarts its BDF2 history
+
+
 def start_history(x, v, h: float):
     """(x_old, v_old) of a history at constant velocity, one step h before (x, v): BDF2's first step."""
     return x - h * v, v
@@ -451,12 +469,13 @@ def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r, hold=None, 
     hold: None or the position constraints of `project`, applied after every global solve; past: with
     par.bdf2, the previous step's (x, v) (None: `start_history`); pre: None or a projection of the free
     nodes applied after every global solve before `project` (body-body contact, `contact.push`).
-    Returns (x+, v+, det F (T, N) at x+, rotations).
+    Returns (x+, v+, det F (T, N) at x+, rotations, the history to pass as the next step's `past`).
 
     BDF2 is the same minimisation with x, v replaced by (4 x - x_old) / 3, (4 v - v_old) / 3 and h by
     2 h / 3 (then v+ = (x+ - (4 x - x_old) / 3) / (2 h / 3)), so the constant matrix is built for 2 h / 3.
     """
     h = par.h_solve
+    x_now, v_now = x, v
     if par.bdf2:
         x_old, v_old = start_history(x, v, par.h) if past is None else past
         x, v = (4.0 * x - x_old) / 3.0, (4.0 * v - v_old) / 3.0
@@ -490,13 +509,14 @@ def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r, hold=None, 
         rhs = b + force
         if par.limit and hold is not None:  # the limits' PD term: pull towards the projection of the iterate
             rhs = rhs + w_limit * project(xf, hold, pin=False)
-        x_hat = _solve(sys, rhs, xf, par.cg)
-        x_hat = project(x_hat if pre is None else pre(x_hat), hold, par.slack if par.limit and hold is not None else 1.0)
-        if rho <= 0:
-            return x_hat, omega
-        omega = jnp.where(k < par.delay, 1.0, jnp.where(k == par.delay, 2.0 / (2.0 - rho * rho),
-                                                        4.0 / (4.0 - rho * rho * omega)))
-        return omega * (x_hat - x_prev) + x_prev, omega
+        free = _solve(sys, rhs, xf, par.cg)
+        x_hat = project(free if pre is None else pre(free), hold, par.slack if par.limit and hold is not None else 1.0)
+        moved = jnp.sum((x_hat - free) ** 2, axis=1, keepdims=True) > RESTART_TOL ** 2  # (n_f, 1, N)
+        if rho > 0:
+            omega = jnp.where(k < par.delay, 1.0, jnp.where(k == par.delay, 2.0 / (2.0 - rho * rho),
+                                                            4.0 / (4.0 - rho * rho * omega)))
+            x_hat = omega * (x_hat - x_prev) + x_prev
+        return x_hat, omega, moved
 
     # The local step's node forces travel in the loop carry (local step at the END of an iteration, the
     # global step at the start of the next): a carry is a materialised buffer (n_f, 3, N). The targets q are
@@ -505,13 +525,18 @@ def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r, hold=None, 
     # component; fenced, each of q's 9 components was one more pass over memory).
     def body(k, carry):
         xf, x_prev, omega, rot, force = carry
-        x_next, omega = solve(k, xf, x_prev, omega, force)
+        x_next, omega, _ = solve(k, xf, x_prev, omega, force)
         force, rot = local(x_next, rot)
         return x_next, xf, omega, rot, force
 
     f0, rot0 = local(y, [r[:, i] for i in range(4)])
     xf, x_prev, omega, r, force = jax.lax.fori_loop(0, par.iterations - 1, body,
                                                     (y, y, jnp.ones((), x.dtype), rot0, f0))
-    x_new, _ = solve(par.iterations - 1, xf, x_prev, omega, force)
+    x_new, _, moved = solve(par.iterations - 1, xf, x_prev, omega, force)
     j = det3(deformation(jnp.concatenate([x_new, xk_new])[sys.tets], sys.grad))
-    return x_new, (x_new - x) / h, j, jnp.stack(r, 1)
+    v_new = (x_new - x) / h
+    history = (x_now, v_now)
+    if par.bdf2 and par.restart and (hold is not None or pre is not None):
+        v_new = jnp.where(moved, (x_new - x_now) / par.h, v_new)
+        history = (jnp.where(moved, x_new - par.h * v_new, x_now), jnp.where(moved, v_new, v_now))
+    return x_new, v_new, j, jnp.stack(r, 1), history

@@ -149,9 +149,9 @@ def _frame(cfg: VolumeConfig, shape: Shape, state: State, inputs):
         hold = (xhat_new, pin, shape.reach, axis / jnp.maximum(depth, 1e-9)[:, None, :],
                 depth if cfg.contact else jnp.full_like(depth, 1e3))
         pre = None if partners is None else (lambda xf: contact.push(xf, xk_new, shape.pairs, partners, pin))
-        x_new, v_new, _, rot = pd.step(shape.sys, par, x, v, xk, xk_new, (xhat_new - xhat) / h, a_ext, rot, hold,
-                                       (x_old, v_old), pre)
-        return x_new, v_new, xk_new, xhat_new, rot, x, v
+        x_new, v_new, _, rot, (x_old, v_old) = pd.step(shape.sys, par, x, v, xk, xk_new, (xhat_new - xhat) / h,
+                                                       a_ext, rot, hold, (x_old, v_old), pre)
+        return x_new, v_new, xk_new, xhat_new, rot, x_old, v_old
 
     x, v, xk, xhat, rot, x_old, v_old = jax.lax.fori_loop(
         0, S, substep, (state.x, state.v, state.xk, state.xhat, state.rot, state.x_old, state.v_old))
