@@ -282,7 +282,7 @@ def test_restart_gives_a_constrained_node_implicit_eulers_velocity_and_a_fresh_h
         sys, par = system(nodes[order], inv[t], n_f, h=1 / 60, iterations=10, bdf2=True, restart=restart)
         r = pd.start_rotation(pd.deformation(jnp.concatenate([x, k])[sys.tets], sys.grad))
         out[restart] = [np.asarray(a) for a in jax.tree.leaves(step(sys, par, x, v, k, k, zero, zero, r, hold, past))]
-    (x0, v0, *_, ho0, hv0), (x1, v1, *_, ho1, hv1) = out[False], out[True]
+    (x0, v0, *_, ho0, _), (x1, v1, *_, ho1, hv1) = out[False], out[True]
     np.testing.assert_allclose(x1, x0, atol=1e-7)
     assert abs(np.linalg.norm(x1[0, :, 0] - np.asarray(x)[0, :, 0]) - 0.01) < 1e-6  # node 0 at its limit
     h = 1 / 60

@@ -146,7 +146,10 @@ def _frame(cfg: VolumeConfig, shape: Shape, state: State, inputs):
         pin = (1.0 - alpha) * state.pin + alpha * pin_new
         axis = xhat_new - xk_new[shape.inner]  # from the inner surface out to the skinned node
         depth = jnp.sqrt(jnp.sum(axis * axis, axis=1))
-        hold = (xhat_new, pin, shape.reach, axis / jnp.maximum(depth, 1e-9)[:, None, :],
+        # The pin contracts a node's offset by 1 - w after every solve: per substep 1 - (1 - w)^(1/S), so a
+        # frame's S substeps contract it by 1 - w whatever S is (the same pin at 1 substep).
+        pin_step = pin if S == 1 else 1.0 - (1.0 - pin) ** (1.0 / S)
+        hold = (xhat_new, pin_step, shape.reach, axis / jnp.maximum(depth, 1e-9)[:, None, :],
                 depth if cfg.contact else jnp.full_like(depth, 1e3))
         pre = None if partners is None else (lambda xf: contact.push(xf, xk_new, shape.pairs, partners, pin))
         x_new, v_new, _, rot, (x_old, v_old) = pd.step(shape.sys, par, x, v, xk, xk_new, (xhat_new - xhat) / h,
