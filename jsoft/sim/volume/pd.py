@@ -200,7 +200,7 @@ def det3(m):
 
 def cofactor(m):
     """(T, 3, 3, N): det(m) m^-T, rows are cross products of the other two rows."""
-    return jnp.stack([_cross(m[:, 1], m[:, 2]), _cross(m[:, 2], m[:, 0]), _cross(m[:, 0], m[:, 1])], axis=1)
+    return _array(_cof(_rows(m)))
 
 
 def polar_rotation(f, iterations: int = 5):
@@ -230,6 +230,12 @@ def _rows(m):
 
 def _array(m):
     return jnp.stack([jnp.stack(row, 1) for row in m], 1)
+
+
+def _cof(m):
+    """Rows of det(m) m^-T from rows m[i][j] (`_rows`): row a is the cross product of rows a + 1 and a + 2."""
+    return [[m[(a + 1) % 3][(b + 1) % 3] * m[(a + 2) % 3][(b + 2) % 3]
+             - m[(a + 1) % 3][(b + 2) % 3] * m[(a + 2) % 3][(b + 1) % 3] for b in range(3)] for a in range(3)]
 
 
 def _det(m):
@@ -423,8 +429,7 @@ def local_targets(sys: System, par: Params, x_all, r, live=None):
     ws, wv = sys.w_shear, sys.w_volume
     if par.volume_energy:  # F - gamma g(J) cof F, g = clip(J, 0.2, 5) - 1: the force is lambda V g(J) dJ/dF
         g, j_bar = fence((par.gamma * (jnp.clip(j_bar, 0.2, 5.0) - 1.0), j_bar), live)
-        cof = [[f[(a + 1) % 3][(b + 1) % 3] * f[(a + 2) % 3][(b + 2) % 3]
-                - f[(a + 1) % 3][(b + 2) % 3] * f[(a + 2) % 3][(b + 1) % 3] for b in range(3)] for a in range(3)]
+        cof = _cof(f)
         q = [[ws * rr[a][b] + wv * (f[a][b] - g * cof[a][b]) for b in range(3)] for a in range(3)]
         return q, j, p
     scale, j_bar = fence((jnp.clip(j_bar, 0.2, 5.0) ** (-par.gamma), j_bar), live)
@@ -505,13 +510,14 @@ def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r, hold=None, 
 
     w_limit = par.limit * m / (h * h)
 
-    def solve(k, xf, x_prev, omega, force):  # the global step, the constraints, Chebyshev
+    def solve(k, xf, x_prev, omega, force, last=False):  # the global step, the constraints, Chebyshev; last:
+        # also which nodes the constraints moved (the restart's mask, (n_f, 1, N)), else None
         rhs = b + force
         if par.limit and hold is not None:  # the limits' PD term: pull towards the projection of the iterate
             rhs = rhs + w_limit * project(xf, hold, pin=False)
         free = _solve(sys, rhs, xf, par.cg)
         x_hat = project(free if pre is None else pre(free), hold, par.slack if par.limit and hold is not None else 1.0)
-        moved = jnp.sum((x_hat - free) ** 2, axis=1, keepdims=True) > RESTART_TOL ** 2  # (n_f, 1, N)
+        moved = jnp.sum((x_hat - free) ** 2, axis=1, keepdims=True) > RESTART_TOL ** 2 if last else None
         if rho > 0:
             omega = jnp.where(k < par.delay, 1.0, jnp.where(k == par.delay, 2.0 / (2.0 - rho * rho),
                                                             4.0 / (4.0 - rho * rho * omega)))
@@ -532,7 +538,7 @@ def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r, hold=None, 
     f0, rot0 = local(y, [r[:, i] for i in range(4)])
     xf, x_prev, omega, r, force = jax.lax.fori_loop(0, par.iterations - 1, body,
                                                     (y, y, jnp.ones((), x.dtype), rot0, f0))
-    x_new, _, moved = solve(par.iterations - 1, xf, x_prev, omega, force)
+    x_new, _, moved = solve(par.iterations - 1, xf, x_prev, omega, force, last=par.bdf2 and par.restart)
     j = det3(deformation(jnp.concatenate([x_new, xk_new])[sys.tets], sys.grad))
     v_new = (x_new - x) / h
     history = (x_now, v_now)
