@@ -40,13 +40,13 @@ class VolumeConfig:
     the world-frame term about the rest-pose sag; burn_in: lead-in frames (the
     motion's point reflection about frame 0, as in the surface model) dropped from the output; chunk:
     frames per compiled scan call; modulus_scale: multiplies mu = rho (4 h f)^2 (calibration: a one-layer
-    region is not the infinite shear layer of that formula; 0.35 puts the measured free-decay frequencies,
-    5-8 Hz at 1, inside fem.md's 1.5-6 Hz band with the tight reach); max_speed: |v| above this (m/s) or a
-    non-finite value is a blow-up; reach: a free node stays within reach x its tissue depth of its skinned
-    place (`pd.project`; 0 = off; above about 0.6 the nodes in the folds are locally unstable and the
-    bent still body drifts, docs/measurements/volume.md); crease: per frame (linear in between), the free
-    nodes of a tet whose volume ratio under pure skinning falls below crease + 0.3 are pulled towards their
-    skinned place, fully at crease (0 = off);
+    region is not the infinite shear layer of that formula; 0.5 puts the measured free-decay frequencies,
+    5-8 Hz at 1, inside fem.md's 1.5-6 Hz band); max_speed: |v| above this (m/s) or a non-finite value is
+    a blow-up; reach: a free node stays within reach x its tissue depth of its skinned place
+    (`pd.project`; 0 = off; with the old non-conservative volume target, volume_energy off, a reach above
+    about 0.6 let the nodes in the folds drift, docs/measurements/volume.md twelfth round); crease: per
+    frame (linear in between), the free nodes of a tet whose volume ratio under pure skinning falls below
+    crease + 0.3 are pulled towards their skinned place, fully at crease (0 = off);
     contact: the inner-body contact constraint of `pd.project` (off: an ablation); limit: contact and reach
     also as PD energy terms of weight limit x m / h^2 (`pd.Params.limit`; 0 = clamps only); cg: the global
     step by this many conjugate-gradient iterations on the sparse matrix (`pd.Params.cg`; 0 = dense inverse);
@@ -64,7 +64,7 @@ class VolumeConfig:
     iterations: int = 10
     fps: float = 60.0
     poisson: float = 0.45
-    modulus_scale: float = 0.35
+    modulus_scale: float = 0.5
     density: float = 1000.0
     min_thickness: float = 0.004
     fold: float = 0.5
@@ -79,8 +79,8 @@ class VolumeConfig:
     burn_in: int = 30
     chunk: int = 60
     max_speed: float = 30.0
-    reach: float = 0.5
-    crease: float = 0.5
+    reach: float = 1.0
+    crease: float = 0.01
     contact: bool = True
     limit: float = 0.0
     cg: int = 5
@@ -91,8 +91,8 @@ class VolumeConfig:
     body_contact: bool = True
     tissue_contact: bool = False
     contact_allowance: bool = False
-    restart: bool = False
-    volume_energy: bool = False
+    restart: bool = True
+    volume_energy: bool = True
 
     def __post_init__(self):
         if self.tissue_contact and not self.contact_allowance:
