@@ -27,8 +27,8 @@ class VolumeConfig:
     """Static settings (hashable: changing one recompiles).
 
     layers: prism layers between skin and inner surface; substeps, iterations: implicit-Euler steps per
-    frame and PD iterations per step (7: 2x iterations change the offsets 2 %, within fem.md's 3 %, at 1.4x
-    the speed of 10; docs/measurements/volume.md fourteenth round); poisson: nu (lambda = 2 mu nu / (1 - 2 nu)); density kg/m^3;
+    frame and PD iterations per step (7: the fewest within fem.md's convergence target; volume.md,
+    fourteenth round); poisson: nu (lambda = 2 mu nu / (1 - 2 nu)); density kg/m^3;
     min_thickness: the flesh under stiff skin, m (kinematic there, but the tets keep the layer closed);
     fold: thickness <= fold x the local convex curvature radius; repair: at most this fraction of the soft
     vertices may be made kinematic because a tet under them is inverted or flat at rest (more is an
