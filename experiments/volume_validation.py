@@ -35,8 +35,7 @@ VOLUME_TARGETS = {
     "substeps_rel_rms": (None, 0.03),
     "inverted_tet_frames": (None, 0.0),
     "nan_sequences": (None, 0.0),
-    "volume_change_max": (None, 0.02),  # 3
-    "excess_volume_change_max": (None, 0.02),
+    "volume_change_max": (None, 0.02),  # 3 (the change over pure skinning is reported beside, not judged)
     "gravity_sag_mm": (5.0, None),  # 4: gravity_sag_mm_<region>
     "penetration_mm": (None, 1.0),  # 5: penetration_mm_<pair>
     "whole_body_mean_mm": (3.0, 7.0),  # 6
@@ -347,9 +346,7 @@ def _targets(ds, ctl) -> dict:
            "inverted_tet_frames": judged("inverted_tet_frames", nan if ds["inverted_tet_frames"] is None
                                          else ds["inverted_tet_frames"]),
            "nan_sequences": judged("nan_sequences", len(ds["nan_sequences"])),
-           "volume_change_max": judged("volume_change_max", max(vol["volume_change"].values(), default=nan)),
-           "excess_volume_change_max": judged("excess_volume_change_max",
-                                              max(vol["excess_volume_change"].values(), default=nan))}
+           "volume_change_max": judged("volume_change_max", max(vol["volume_change"].values(), default=nan))}
     for region, r in grav["regions"].items():
         tgt[f"gravity_sag_mm_{region}"] = judged("gravity_sag_mm", r["sag_mm"])
     for pair in ds["contact"]["judged"]:

@@ -52,7 +52,7 @@ def run(sys, par, x, xk, steps, a_ext=None, v=None):
         a = jnp.broadcast_to(jnp.asarray(a_ext, jnp.float32)[None, :, None], x.shape)
     r = pd.start_rotation(pd.deformation(jnp.concatenate([x, xk])[sys.tets], sys.grad))
     for _ in range(steps):
-        x, v, j, r, _ = step(sys, par, x, v, xk, xk, jnp.zeros_like(x), a, r)
+        x, v, j, r, _, _ = step(sys, par, x, v, xk, xk, jnp.zeros_like(x), a, r)
     return np.asarray(x[..., 0]), np.asarray(v[..., 0]), np.asarray(j[:, 0])
 
 
@@ -148,7 +148,7 @@ def test_bdf2_is_closer_to_the_fine_solution_and_converges_faster_than_implicit_
         r = pd.start_rotation(pd.deformation(jnp.concatenate([x, k])[sys.tets], sys.grad))
         out = []
         for i in range(frames * round(1 / (fps * h))):
-            x, v, _, r, past = step(sys, par, x, v, k, k, zero, zero, r, None, past)
+            x, v, _, r, past, _ = step(sys, par, x, v, k, k, zero, zero, r, None, past)
             if (i + 1) % round(1 / (fps * h)) == 0:
                 out.append(np.asarray(x[..., 0], np.float64))
         return np.stack(out)
@@ -186,7 +186,7 @@ def test_shear_damping_damps_a_shear_mode_far_less_than_damping_through_the_pd_m
         r = pd.start_rotation(pd.deformation(jnp.concatenate([x, k])[sys.tets], sys.grad))
         out = []
         for i in range(frames * every):
-            x, v, _, r, past = step(sys, par, x, v, k, k, zero, zero, r, None, past)
+            x, v, _, r, past, _ = step(sys, par, x, v, k, k, zero, zero, r, None, past)
             if (i + 1) % every == 0:
                 out.append(float(np.asarray(x[:nv, 0, 0]).mean()))
         out = np.asarray(out)
@@ -384,3 +384,55 @@ def test_a_batch_of_mixed_shapes_matches_each_shape_alone():
     for i, job in enumerate(jobs):
         alone = mixed.simulate_one(job).offsets
         np.testing.assert_allclose(out[i], alone, atol=1e-5)  # rounding (0.01 mm) vs > 0.1 mm apart
+
+
+def test_region_gradients_are_the_derivative_of_the_region_volumes():
+    """`pd.region_gradients` (the pressure's A) against autodiff of sum_t V_t det F_t per region, at rest."""
+    nodes, t, _ = block(layers=2, n=2)
+    n_f = 2 * 9  # the top two node layers
+    group = (nodes[t].mean(1)[:, 0] > 0.05).astype(np.int32)  # two regions, split at x = 5 cm
+    sys, _ = system(nodes, t, n_f)
+    x = jnp.asarray(nodes[..., None], jnp.float32)
+
+    def volumes(xf):
+        xa = jnp.concatenate([xf, x[n_f:]])
+        j = pd.det3(pd.deformation(xa[sys.tets], sys.grad))[:, 0]
+        return jax.ops.segment_sum(sys.volume[:, 0] * j, jnp.asarray(group), num_segments=2)
+
+    auto = np.asarray(jax.jacfwd(volumes)(x[:n_f]))[..., 0]  # (2, n_f, 3)
+    dm = np.stack([nodes[t[:, c]] - nodes[t[:, 0]] for c in (1, 2, 3)], axis=-1)
+    a = pd.region_gradients(t, pd.gradients(np.linalg.inv(dm)), np.linalg.det(dm) / 6.0, group, 2, n_f)
+    np.testing.assert_allclose(a.transpose(2, 0, 1), auto, atol=1e-6 * np.abs(auto).max())
+    assert np.abs(a).max() > 0 and (np.abs(a).sum((0, 1)) > 0).all()
+
+
+def test_region_pressure_holds_the_volume_a_load_squeezes_out():
+    """A block (bottom kinematic) loaded by twice gravity: without the pressure the per-tet volume term
+    (Poisson 0.45) lets both halves lose 2 % of their volume; with it, the settled volumes are back at
+    rest (the known truth) to within a tenth of that at 7 PD iterations, and to 0.02 % at 30 (the pressure's
+    fixed point is the rest volume; 7 iterations settle on a state of the truncated iteration), and the
+    block still sags (the pressure acts on volume, not on shape)."""
+    nodes, t, nv = block(layers=2, n=3)
+    n_f = 2 * nv
+    group = (nodes[t].mean(1)[:, 0] > 0.05).astype(np.int32)
+    x0 = jnp.asarray(nodes[:n_f, :, None], jnp.float32)
+    xk = jnp.asarray(nodes[n_f:, :, None], jnp.float32)
+    out = {}
+    for iterations, pressure in ((7, 0.0), (7, 0.5), (30, 0.5)):
+        par = pd.Params(h=1 / 60, iterations=iterations, alpha=20.0, volume_energy=True, pressure=pressure)
+        lam = 2 * 3000.0 * 0.45 / 0.1
+        sys = pd.build_system(nodes, t, n_f, np.full(len(t), 3000.0), np.full(len(t), lam), 1000.0, par, group, 2)
+        x, v, prs = x0, jnp.zeros_like(x0), None
+        a = jnp.broadcast_to(jnp.asarray([0.0, -20.0, 0.0], jnp.float32)[None, :, None], x.shape)
+        r = pd.start_rotation(pd.deformation(jnp.concatenate([x, xk])[sys.tets], sys.grad))
+        for _ in range(240):
+            x, v, j, r, _, prs = step(sys, par, x, v, xk, xk, jnp.zeros_like(x), a, r, pressure=prs)
+        vol = np.asarray(pd.region_volumes(sys, j))[:, 0] / np.asarray(sys.group_volume)[:, 0] - 1.0
+        out[iterations, pressure] = vol, float(np.asarray(x0 - x)[:, 1].mean()), np.abs(np.asarray(v)).max()
+    lost, sag0, _ = out[7, 0.0]
+    assert (lost < -0.015).all(), lost
+    for key, tol in (((7, 0.5), 0.1 * np.abs(lost).min()), ((30, 0.5), 2e-4)):
+        held, sag, speed = out[key]
+        assert np.abs(held).max() < tol, (key, held)
+        assert speed < 1e-3  # settled
+        assert sag > 0.5 * sag0 > 1e-3  # still sags by millimetres

@@ -151,7 +151,7 @@ def test_volume_branch_of_validate_dataset_judges_every_target(tmp_path):
                                budget=budget, progress=lines.append)
     tgt = summary["targets"]
     rows = {"rest_still_max_mm", "posed_still_drift_mm", "galilean_max_mm", "iterations_rel_rms", "substeps_rel_rms",
-            "inverted_tet_frames", "nan_sequences", "volume_change_max", "excess_volume_change_max",
+            "inverted_tet_frames", "nan_sequences", "volume_change_max",
             "gravity_sag_mm_belly", "gravity_sag_mm_breasts", "penetration_mm_thighs", "penetration_mm_arm_torso",
             "whole_body_mean_mm", "running_soft_max_mm", "still_vertex_fraction", "energy_above_15hz", "fat_ratio",
             "fat_speed_ratio", "fat_monotonic"}

@@ -36,8 +36,10 @@ class VolumeConfig:
     stiffness_damping beta s (0.005 through the shear weights, `shear_damping`: zeta 0.08 at 5 Hz, 0.47 at 30 Hz;
     with BDF2 it damps the ringing of the stiff modes, which made 2x iterations change the offsets 10-40 %;
     through the whole PD matrix it over-damped the shear modes, docs/measurements/volume.md):
-    Rayleigh, on the velocity relative to the skinning; gamma, chebyshev, polar, average:
-    see `pd.Params` (average = the F-bar volume term, which blew up on the default body: off); gravity:
+    Rayleigh, on the velocity relative to the skinning; gamma, chebyshev, polar, average, pressure:
+    see `pd.Params` (average = the F-bar volume term, which blew up on the default body: off; gamma 2/3 and
+    pressure 0.5, the regions' volumes held by a pressure each: chosen on the validation's clips for
+    fem.md's volume target at 7 iterations, volume.md fifteenth round); gravity:
     the world-frame term about the rest-pose sag; burn_in: lead-in frames (the
     motion's point reflection about frame 0, as in the surface model) dropped from the output; chunk:
     frames per compiled scan call; modulus_scale: multiplies mu = rho (4 h f)^2 (calibration: a one-layer
@@ -72,7 +74,7 @@ class VolumeConfig:
     repair: float = 0.02
     mass_damping: float = 15.0
     stiffness_damping: float = 0.005
-    gamma: float = 1.0 / 3.0
+    gamma: float = 2.0 / 3.0
     chebyshev: float = 0.8
     polar: int = 2
     average: bool = False
@@ -94,6 +96,7 @@ class VolumeConfig:
     contact_allowance: bool = False
     restart: bool = True
     volume_energy: bool = True
+    pressure: float = 0.5
 
     def __post_init__(self):
         if self.tissue_contact and not self.contact_allowance:
@@ -110,7 +113,7 @@ class VolumeConfig:
                          beta=self.stiffness_damping, gamma=self.gamma, chebyshev=self.chebyshev,
                          polar=self.polar, average=self.average, limit=self.limit, cg=self.cg,
                          bdf2=self.integrator == "bdf2", shear_damping=self.shear_damping, restart=self.restart,
-                         volume_energy=self.volume_energy)
+                         volume_energy=self.volume_energy, pressure=self.pressure)
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -12,9 +12,12 @@ by local / global alternation. Local: per tet the deformation gradient F = Ds Dm
   - unit volume (near-incompressibility, w = lambda V / gamma): F J^-gamma with J = det F (per tet: on a
     prism layer this locks, two tets per degree of freedom; `average` uses J averaged over the tet's
     nodes instead, F-bar, which is not a projection and blew up). gamma = 1/3 is the projection onto
-    det = 1; a larger gamma
-    over-relaxes it (a smaller weight in the global matrix for the same stiffness), but at 2/3 the
-    iterations of thin, stiff tets oscillate with a factor near -1 and blew up (measured).
+    det = 1; a larger gamma over-relaxes it (a smaller weight in the global matrix for the same stiffness:
+    the volume modes converge in fewer iterations). With the scaling target F J^-gamma, 2/3 made thin,
+    stiff tets oscillate with a factor near -1 and blow up; with the conservative target
+    (`volume_energy`) it is stable (docs/measurements/volume.md);
+  - each region's volume (`pressure`): a pressure per region and sequence, a Lagrange multiplier
+    updated after every global solve (`region_pressure`), whose force joins the volume targets.
 Global: (M (1 + alpha h) / h^2 + L + beta / h D) x+ = rhs, L = sum_t w_t G_t^T G_t and D = L (or the shear
 weights' part, `Params.shear_damping`), a constant matrix per body shape (its sparse rows for a few CG
 iterations, or its dense inverse as one matmul for all sequences). Damping is Rayleigh-style (alpha M +
@@ -31,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
 import scipy.sparse
+import scipy.sparse.linalg
 
 from jsoft.body.geometry import incidence
 
@@ -60,7 +64,11 @@ class Params(NamedTuple):
     the volume term's target is F - gamma (J - 1) cof F (J clipped to [0.2, 5]), so its force lambda V (J - 1)
     dJ/dF is the gradient of lambda V (J - 1)^2 / 2, instead of the scaling F J^-gamma, which is not the
     closest point on det = 1: its force is no energy's gradient where a tet shears (F not a scaled rotation)
-    and can feed a motion energy (same force to first order at rest)."""
+    and can feed a motion energy (same force to first order at rest); pressure: each region's volume held at
+    its rest value by a pressure per region and sequence (a Lagrange multiplier, `region_pressure`), updated
+    every iteration by this relaxation of the Uzawa step (0 = off): the per-tet term alone is a penalty that
+    PD's few iterations leave soft, and a region of a one-layer shell loses volume wherever its skin moves
+    in."""
 
     h: float
     iterations: int = 10
@@ -78,6 +86,7 @@ class Params(NamedTuple):
     shear_damping: bool = False
     restart: bool = False
     volume_energy: bool = False
+    pressure: float = 0.0
 
     @property
     def h_solve(self) -> float:
@@ -96,7 +105,9 @@ class System(NamedTuple):
     (padding 4T); mass (n_f, S) kg; k_inv (n_f, n_f) inverse of the global matrix (one shape only; (0, 0)
     with params.cg); k_diag (n_f, S), k_nbr (n_f, D') free neighbours (padding n_f), k_off (n_f, D', S):
     the same matrix in sparse rows; volume (T, S) m^3; group (T,) int32 and group_volume (G, S) m^3 for
-    per-region volume bookkeeping.
+    per-region volume bookkeeping; schur_inv (G, G, S) the inverse of the regions' volume Schur complement
+    A^T K^-1 A at rest (A: the free nodes' gradients of the region volumes; zero rows and columns for a
+    region without free nodes), the pressure's Newton step (`region_pressure`).
     """
 
     tets: jax.Array
@@ -114,6 +125,7 @@ class System(NamedTuple):
     volume: jax.Array
     group: jax.Array
     group_volume: jax.Array
+    schur_inv: jax.Array
 
 
 def gradients(rest_inv) -> np.ndarray:
@@ -161,11 +173,42 @@ def build_system(rest_nodes, tets, num_free: int, mu, lam, density: float, param
     share = np.where(node_tets < len(tets), np.append(vol, 0.0)[node_tets], 0.0)
     node_w = share / np.maximum(share.sum(1, keepdims=True), 1e-30)
     group = np.zeros(len(tets), np.int32) if group is None else np.asarray(group, np.int32)
+    # The pressure's step uses the converged response: the volume term's tangent stiffness is lambda V,
+    # gamma x its PD weight, the rest of which the local step takes back over the iterations (the PD
+    # matrix's own response, one solve ahead, made a step 2-3x too long: the regions rang, measured).
+    schur_inv = np.zeros((num_groups, num_groups))
+    if params.pressure:
+        k_t = k - laplacian(tets, grad, w_v * (1.0 - params.gamma), n)[:num_free, :num_free]
+        schur_inv = volume_schur_inv(k_t, region_gradients(tets, grad, vol, group, num_groups, num_free))
     f32 = lambda a: jnp.asarray(np.asarray(a, np.float32)[..., None])  # noqa: E731 (the sequence axis, S = 1)
     return System(jnp.asarray(tets), f32(grad), f32(w_s), f32(w_v), jnp.asarray(node_tets), f32(node_w),
                   jnp.asarray(corner_table[:num_free].astype(np.int32)), f32(node_mass[:num_free]),
                   jnp.asarray(np.asarray(k_inv, np.float32)), f32(diag), jnp.asarray(nbr), f32(off), f32(vol),
-                  jnp.asarray(group), f32(np.bincount(group, vol, minlength=num_groups)))
+                  jnp.asarray(group), f32(np.bincount(group, vol, minlength=num_groups)), f32(schur_inv))
+
+
+def region_gradients(tets, grad, vol, group, num_groups: int, num_free: int) -> np.ndarray:
+    """(n_f, 3, G) dV_g / dx of the free nodes at rest: sum over region g's tets of V_t g_c (F = I there)."""
+    a = np.zeros((num_free, 3, num_groups))
+    for c in range(4):
+        node = tets[:, c]
+        free = node < num_free
+        np.add.at(a, (node[free], slice(None), group[free]), vol[free, None] * grad[free, c])
+    return a
+
+
+def volume_schur_inv(k, a) -> np.ndarray:
+    """(G, G) the inverse of S = A^T K^-1 A over the regions that have free nodes (zero rows and columns
+    elsewhere), k (n_f, n_f) sparse, a (n_f, 3, G) (`region_gradients`)."""
+    num_free, _, num_groups = a.shape
+    out = np.zeros((num_groups, num_groups))
+    if not num_free:
+        return out
+    ka = scipy.sparse.linalg.splu(scipy.sparse.csc_matrix(k)).solve(a.reshape(num_free, -1))
+    s = np.einsum("ig,ih->gh", a.reshape(-1, num_groups), ka.reshape(-1, num_groups))
+    live = np.flatnonzero(np.diag(s) > 1e-12 * max(np.diag(s).max(), 1e-300))
+    out[np.ix_(live, live)] = np.linalg.inv(s[np.ix_(live, live)])
+    return out
 
 
 SHARED = ("tets", "node_tets", "corners", "k_inv", "k_nbr", "group")  # System fields without a sequence axis
@@ -413,12 +456,26 @@ def _solve(sys: System, rhs, x0=None, cg: int = 0):
     return (sys.k_inv @ rhs.reshape(n, c * k)).reshape(n, c, k)
 
 
-def local_targets(sys: System, par: Params, x_all, r, live=None):
-    """Per-tet weighted targets w_s R + w_v P_vol (rows, lists of (T, N)), det F (T, N) and the rotations R
-    at x_all (4 quaternion components (T, N)), from the guess r (the same form). Where J (or, with
-    par.average, J~) is below 0.2 (a tet crushed or inverted, e.g. by the skinning of a sharply bent joint)
-    the volume target is R too. live: a traced True to `fence` the intermediate results (inside the
-    solver's loop)."""
+def region_volumes(sys: System, j):
+    """(G, N) region volumes from det F (T, N)."""
+    return jax.ops.segment_sum(sys.volume * j, sys.group, num_segments=sys.group_volume.shape[0])
+
+
+def region_pressure(sys: System, par: Params, j, pressure):
+    """The regions' pressures (G, N) after one relaxed Newton (Uzawa) step towards V_g = V_g at rest:
+    P + par.pressure S^-1 (V_rest - V(x)), S = A^T K^-1 A at rest (`System.schur_inv`), which is how far the
+    next global solve moves V for a change of P (that solve's right-hand side gains P_g dV_g / dx)."""
+    miss = sys.group_volume - region_volumes(sys, j)  # (G, N)
+    return pressure + par.pressure * jnp.sum(sys.schur_inv * miss[None], axis=1)
+
+
+def local_targets(sys: System, par: Params, x_all, r, live=None, pressure=None, update: bool = True):
+    """Per-tet weighted targets w_s R + w_v P_vol (rows, lists of (T, N)), det F (T, N), the rotations R
+    at x_all (4 quaternion components (T, N)), from the guess r (the same form), and the regions'
+    pressures (G, N) (None when pressure is None), updated at x_all (`region_pressure`) if `update`, whose
+    force P_g dV_g / dx = G^T (P_g V_t cof F) joins the targets. Where J (or, with par.average, J~) is below 0.2
+    (a tet crushed or inverted, e.g. by the skinning of a sharply bent joint) the volume target is R too.
+    live: a traced True to `fence` the intermediate results (inside the solver's loop)."""
     xc = x_all[sys.tets]  # (T, 4, 3, N)
     g = [[sys.grad[:, c, j] for j in range(3)] for c in range(4)]
     f = fence([[sum(xc[:, c, i] * g[c][j] for c in range(4)) for j in range(3)] for i in range(3)], live)
@@ -427,15 +484,22 @@ def local_targets(sys: System, par: Params, x_all, r, live=None):
     j_bar = jnp.mean(node_average(sys, j)[sys.tets], axis=1) if par.average else j  # (T, N)
     rr = quat_rows(p)  # a few products per entry from the fenced quaternion
     ws, wv = sys.w_shear, sys.w_volume
+    push = 0.0  # the pressure's coefficient of cof F per tet
+    if pressure is not None:
+        pressure = region_pressure(sys, par, j, pressure) if update else pressure
+        push = pressure[sys.group] * sys.volume
     if par.volume_energy:  # F - gamma g(J) cof F, g = clip(J, 0.2, 5) - 1: the force is lambda V g(J) dJ/dF
-        g, j_bar = fence((par.gamma * (jnp.clip(j_bar, 0.2, 5.0) - 1.0), j_bar), live)
+        c, j_bar = fence((wv * par.gamma * (jnp.clip(j_bar, 0.2, 5.0) - 1.0) - push, j_bar), live)
         cof = _cof(f)
-        q = [[ws * rr[a][b] + wv * (f[a][b] - g * cof[a][b]) for b in range(3)] for a in range(3)]
-        return q, j, p
+        q = [[ws * rr[a][b] + wv * f[a][b] - c * cof[a][b] for b in range(3)] for a in range(3)]
+        return q, j, p, pressure
     scale, j_bar = fence((jnp.clip(j_bar, 0.2, 5.0) ** (-par.gamma), j_bar), live)
     ok = j_bar > 0.2
     q = [[ws * rr[a][b] + wv * jnp.where(ok, f[a][b] * scale, rr[a][b]) for b in range(3)] for a in range(3)]
-    return q, j, p
+    if pressure is not None:
+        push, cof = fence(push, live), _cof(f)
+        q = [[q[a][b] + push * cof[a][b] for b in range(3)] for a in range(3)]
+    return q, j, p, pressure
 
 
 def project(x, hold, slack: float = 1.0, pin: bool = True):
@@ -464,7 +528,8 @@ def start_history(x, v, h: float):
     return x - h * v, v
 
 
-def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r, hold=None, past=None, pre=None):
+def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r, hold=None, past=None, pre=None,
+         pressure=None):
     """One implicit step (implicit Euler, or BDF2 with par.bdf2) of every sequence.
 
     x, v (n_f, 3, N) free positions / velocities; xk, xk_new (n_k, 3, N) kinematic positions at the start
@@ -473,8 +538,10 @@ def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r, hold=None, 
     the warm start);
     hold: None or the position constraints of `project`, applied after every global solve; past: with
     par.bdf2, the previous step's (x, v) (None: `start_history`); pre: None or a projection of the free
-    nodes applied after every global solve before `project` (body-body contact, `contact.push`).
-    Returns (x+, v+, det F (T, N) at x+, rotations, the history to pass as the next step's `past`).
+    nodes applied after every global solve before `project` (body-body contact, `contact.push`);
+    pressure: the regions' pressures (G, N) at the end of the previous step (the warm start; None: zero).
+    Returns (x+, v+, det F (T, N) at x+, rotations, the history to pass as the next step's `past`, the
+    pressures; None with par.pressure 0).
 
     BDF2 is the same minimisation with x, v replaced by (4 x - x_old) / 3, (4 v - v_old) / 3 and h by
     2 h / 3 (then v+ = (x+ - (4 x - x_old) / 3) / (2 h / 3)), so the constant matrix is built for 2 h / 3.
@@ -504,9 +571,9 @@ def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r, hold=None, 
 
     live = jnp.any(jnp.isfinite(v[:1]))  # the `fence` predicate: traced, its value does not matter (n_f = 0 too)
 
-    def local(xf, rot):  # the weighted targets' node forces G^T q
-        q, _, rot = local_targets(sys, par, jnp.concatenate([xf, xk_new]), rot, live)
-        return node_forces(sys, q), rot
+    def local(xf, rot, prs, update=True):  # the weighted targets' node forces G^T q
+        q, _, rot, prs = local_targets(sys, par, jnp.concatenate([xf, xk_new]), rot, live, prs, update)
+        return node_forces(sys, q), rot, prs
 
     w_limit = par.limit * m / (h * h)
 
@@ -530,14 +597,18 @@ def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r, hold=None, 
     # volume scale, a few products each (unfenced, XLA recomputed the whole local step per corner and
     # component; fenced, each of q's 9 components was one more pass over memory).
     def body(k, carry):
-        xf, x_prev, omega, rot, force = carry
+        xf, x_prev, omega, rot, force, prs = carry
         x_next, omega, _ = solve(k, xf, x_prev, omega, force)
-        force, rot = local(x_next, rot)
-        return x_next, xf, omega, rot, force
+        force, rot, prs = local(x_next, rot, prs)
+        return x_next, xf, omega, rot, force, prs
 
-    f0, rot0 = local(y, [r[:, i] for i in range(4)])
-    xf, x_prev, omega, r, force = jax.lax.fori_loop(0, par.iterations - 1, body,
-                                                    (y, y, jnp.ones((), x.dtype), rot0, f0))
+    if par.pressure and pressure is None:
+        pressure = jnp.zeros(sys.group_volume.shape[:1] + x.shape[-1:], x.dtype)
+    # The pressures are updated at the solves' iterates only: the prediction y (inertia and h^2 a_ext ahead)
+    # is no candidate solution, and a step at it left a settled body off its rest volume (measured).
+    f0, rot0, p0 = local(y, [r[:, i] for i in range(4)], pressure if par.pressure else None, update=False)
+    xf, x_prev, omega, r, force, pressure = jax.lax.fori_loop(0, par.iterations - 1, body,
+                                                              (y, y, jnp.ones((), x.dtype), rot0, f0, p0))
     x_new, _, moved = solve(par.iterations - 1, xf, x_prev, omega, force, last=par.bdf2 and par.restart)
     j = det3(deformation(jnp.concatenate([x_new, xk_new])[sys.tets], sys.grad))
     v_new = (x_new - x) / h
@@ -545,4 +616,4 @@ def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r, hold=None, 
     if par.bdf2 and par.restart and (hold is not None or pre is not None):
         v_new = jnp.where(moved, (x_new - x_now) / par.h, v_new)
         history = (jnp.where(moved, x_new - par.h * v_new, x_now), jnp.where(moved, v_new, v_now))
-    return x_new, v_new, j, jnp.stack(r, 1), history
+    return x_new, v_new, j, jnp.stack(r, 1), history, pressure

@@ -55,7 +55,8 @@ class State(NamedTuple):
     rot (T, 4, N) the tets' rotations, unit quaternions (the PD local step's warm start); length (N,)
     frames of each sequence, lead-in included (the statistics skip the padding after it); pin (n_f, N) the
     crease pin (`_pin`) at the last frame's pose; x_old, v_old (n_f, 3, N) the free nodes one step
-    earlier (the BDF2 history; implicit Euler ignores them)."""
+    earlier (the BDF2 history; implicit Euler ignores them); pressure (G, N) the regions' pressures, Pa
+    (`pd.region_pressure`; zero when VolumeConfig.pressure is 0)."""
 
     x: jax.Array
     v: jax.Array
@@ -77,6 +78,7 @@ class State(NamedTuple):
     pin: jax.Array
     x_old: jax.Array
     v_old: jax.Array
+    pressure: jax.Array
 
 
 def _blend(weights, G, t):
@@ -136,7 +138,7 @@ def _frame(cfg: VolumeConfig, shape: Shape, state: State, inputs):
     ag_old, ag_new = _gravity_frame(shape, nf, state.G, g), _gravity_frame(shape, nf, G, g)
 
     def substep(s, carry):
-        x, v, xk, xhat, rot, x_old, v_old = carry
+        x, v, xk, xhat, rot, x_old, v_old, prs = carry
         alpha = (s + 1).astype(jnp.float32) / S
         xs = (1.0 - alpha) * xh_old + alpha * xh
         xk_new, xhat_new = xs[nf:], xs[:nf]
@@ -152,12 +154,13 @@ def _frame(cfg: VolumeConfig, shape: Shape, state: State, inputs):
         hold = (xhat_new, pin_step, shape.reach, axis / jnp.maximum(depth, 1e-9)[:, None, :],
                 depth if cfg.contact else jnp.full_like(depth, 1e3))
         pre = None if partners is None else (lambda xf: contact.push(xf, xk_new, shape.pairs, partners, pin))
-        x_new, v_new, _, rot, (x_old, v_old) = pd.step(shape.sys, par, x, v, xk, xk_new, (xhat_new - xhat) / h,
-                                                       a_ext, rot, hold, (x_old, v_old), pre)
-        return x_new, v_new, xk_new, xhat_new, rot, x_old, v_old
+        x_new, v_new, _, rot, (x_old, v_old), prs = pd.step(shape.sys, par, x, v, xk, xk_new, (xhat_new - xhat) / h,
+                                                            a_ext, rot, hold, (x_old, v_old), pre,
+                                                            prs if par.pressure else None)
+        return x_new, v_new, xk_new, xhat_new, rot, x_old, v_old, prs if par.pressure else carry[-1]
 
-    x, v, xk, xhat, rot, x_old, v_old = jax.lax.fori_loop(
-        0, S, substep, (state.x, state.v, state.xk, state.xhat, state.rot, state.x_old, state.v_old))
+    x, v, xk, xhat, rot, x_old, v_old, prs = jax.lax.fori_loop(
+        0, S, substep, (state.x, state.v, state.xk, state.xhat, state.rot, state.x_old, state.v_old, state.pressure))
     x_all = jnp.concatenate([x, xk])
     j = pd.det3(pd.deformation(x_all[shape.sys.tets], shape.sys.grad))  # once per frame, not per substep
     skin = x_all[shape.skin]
@@ -191,6 +194,7 @@ def _frame(cfg: VolumeConfig, shape: Shape, state: State, inputs):
     delta = jnp.where(dead[None, None], 0.0, delta)
     skin = jnp.where(dead[None, None], xh[shape.skin], skin)
     rot = jnp.where(dead[None, None], jnp.array([1.0, 0.0, 0.0, 0.0], x.dtype)[None, :, None], rot)
+    prs = jnp.where(dead[None], 0.0, prs)
     # Bookkeeping over the output frames only: the lead-in's point-reflected poses bend joints past
     # their range (hyperextended knees), where the skinning alone inverts ~1,000 tets (measured).
     # and not in the padding after a sequence's end (its frozen last pose is a sudden stop).
@@ -204,7 +208,7 @@ def _frame(cfg: VolumeConfig, shape: Shape, state: State, inputs):
                 during(jnp.maximum(state.skin_volume_change, change_of(v_skin, vol_rest)), state.skin_volume_change),
                 during(jnp.maximum(state.excess_volume_change, change_of(v_sim, v_skin)), state.excess_volume_change),
                 during(jnp.maximum(state.peak, jnp.sqrt(jnp.max(jnp.sum(u * u, axis=1), axis=0))), state.peak), rot,
-                state.length, pin_new, x_old, v_old)
+                state.length, pin_new, x_old, v_old, prs)
     return new, (skin, delta)
 
 
@@ -227,7 +231,7 @@ def _start(cfg: VolumeConfig, shape: Shape, G0, t0, G1, t1, length) -> State:
     v0 = (x1[:nf] - x0[:nf]) * cfg.fps
     return State(x0[:nf], v0, x0[nf:], x0[:nf], G0, t0, jnp.zeros((), jnp.int32), zi - 1, zi, zi,
                  jnp.ones((n,), jnp.float32), zg, zg, zg, jnp.zeros((n,), jnp.float32), rot, length, pin,
-                 *pd.start_history(x0[:nf], v0, cfg.params().h))
+                 *pd.start_history(x0[:nf], v0, cfg.params().h), zg)
 
 
 # ---------------------------------------------------------------------------------------------------
