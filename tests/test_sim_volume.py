@@ -237,7 +237,7 @@ def test_volume_energy_force_is_the_gradient_of_its_energy_and_the_scaling_targe
 
         def force(x):  # (n * 3,) -> (n * 3,): G^T w_v P(F) - G^T w_v F
             xa = x.reshape(-1, 3, 1)
-            q, _, _ = pd.local_targets(sys, par, xa, r)
+            q, *_ = pd.local_targets(sys, par, xa, r)
             f = pd.deformation(xa[sys.tets], sys.grad) * sys.w_volume[:, None, None]
             return (pd.node_forces(sys, q) - pd.node_forces(sys, f)).reshape(-1)
         return sys, force
