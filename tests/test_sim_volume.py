@@ -9,7 +9,7 @@ from jsoft.body.toy import toy_body
 from jsoft.errors import InputError
 from jsoft.sim.core import GRAVITY
 from jsoft.sim.simulator import Job
-from jsoft.sim.volume import VolumeConfig, VolumeSimulator, pd, tets
+from jsoft.sim.volume import VolumeConfig, VolumeSimulator, pd, system, tets
 
 
 def grid(n: int = 3, size: float = 0.1):
@@ -34,10 +34,10 @@ def block(layers: int = 3, n: int = 3, size: float = 0.1):
     return nodes, t, len(v)
 
 
-def system(nodes, t, num_free, nu=0.45, mu=300.0, h=1 / 120, **kw):
+def pd_system(nodes, t, num_free, nu=0.45, mu=300.0, h=1 / 120, **kw):
     lam = 2 * mu * nu / (1 - 2 * nu)
     par = pd.Params(h=h, **kw)
-    return pd.build_system(nodes, t, num_free, np.full(len(t), mu), np.full(len(t), lam), 1000.0, par), par
+    return system.build_system(nodes, t, num_free, np.full(len(t), mu), np.full(len(t), lam), 1000.0, par), par
 
 
 step = jax.jit(pd.step, static_argnums=1)
@@ -108,7 +108,7 @@ def test_rotations_are_the_polar_rotation_and_stay_proper():
 
 def test_free_body_falls_at_g_undeformed():
     nodes, t, _ = block()
-    sys, par = system(nodes, t, len(nodes))  # every node free: no skeleton holds it
+    sys, par = pd_system(nodes, t, len(nodes))  # every node free: no skeleton holds it
     x, v, j = run(sys, par, nodes, np.zeros((0, 3)), 12, a_ext=GRAVITY)
     n = 12  # implicit Euler: v_n = n h g, x_n = x_0 + h^2 g n (n + 1) / 2
     np.testing.assert_allclose(v.mean(0), n * par.h * GRAVITY, atol=1e-4)
@@ -119,7 +119,7 @@ def test_free_body_falls_at_g_undeformed():
 
 def test_stretched_tet_returns_to_rest():
     nodes, t, _ = block(layers=1, n=1)
-    sys, par = system(nodes, t, len(nodes), h=1 / 60, alpha=2.0)
+    sys, par = pd_system(nodes, t, len(nodes), h=1 / 60, alpha=2.0)
     stretched = nodes * np.array([1.3, 0.8, 1.0])
     x, v, j = run(sys, par, stretched, np.zeros((0, 3)), 400)
     f = np.asarray(pd.deformation(jnp.asarray(x[t][..., None], jnp.float32), sys.grad))[..., 0]
@@ -141,7 +141,7 @@ def test_bdf2_is_closer_to_the_fine_solution_and_converges_faster_than_implicit_
     xk = nodes[order][free.sum():]
 
     def path(h, bdf2, frames=20, fps=60.0):  # positions at every 1 / fps s
-        sys, par = system(nodes[order], inv[t], int(free.sum()), mu=60.0, h=h, alpha=2.0, iterations=30, bdf2=bdf2)
+        sys, par = pd_system(nodes[order], inv[t], int(free.sum()), mu=60.0, h=h, alpha=2.0, iterations=30, bdf2=bdf2)
         x = jnp.asarray(x0[: free.sum(), :, None], jnp.float32)
         k = jnp.asarray(xk[..., None], jnp.float32)
         v, zero, past = jnp.zeros_like(x), jnp.zeros_like(x), None
@@ -178,7 +178,7 @@ def test_shear_damping_damps_a_shear_mode_far_less_than_damping_through_the_pd_m
     h, every = 1 / 480, 8
 
     def zeta(beta: float, shear: bool, frames: int = 150):  # damping ratio of the top layer's sideways motion
-        sys, par = system(nodes[order], inv[t], int(free.sum()), h=h, iterations=30, bdf2=True, beta=beta,
+        sys, par = pd_system(nodes[order], inv[t], int(free.sum()), h=h, iterations=30, bdf2=True, beta=beta,
                           shear_damping=shear)
         x = jnp.asarray(x0[: free.sum(), :, None], jnp.float32)
         k = jnp.asarray(xk[..., None], jnp.float32)
@@ -210,7 +210,7 @@ def test_squash_keeps_volume_at_poisson_049():
     inv[order] = np.arange(len(order))
     change = {}
     for nu in (0.0, 0.49):
-        sys, par = system(nodes[order], inv[t], len(free), nu=nu, alpha=20.0, iterations=20)
+        sys, par = pd_system(nodes[order], inv[t], len(free), nu=nu, alpha=20.0, iterations=20)
         xk = nodes[order][len(free):].copy()
         xk[: nv, 1] -= 0.01
         x, _, j = run(sys, par, nodes[order][: len(free)], xk, 120)
@@ -230,7 +230,7 @@ def test_volume_energy_force_is_the_gradient_of_its_energy_and_the_scaling_targe
     x0 = nodes @ np.array([[1.0, 0.35, 0.0], [0.0, 0.9, 0.2], [0.1, 0.0, 1.05]]) + 0.004 * rng.normal(size=nodes.shape)
 
     def force_of(par):
-        sys, _ = system(nodes, t, len(nodes))
+        sys, _ = pd_system(nodes, t, len(nodes))
         sys = sys._replace(w_shear=jnp.zeros_like(sys.w_shear))
         r = pd.start_rotation(pd.deformation(jnp.asarray(x0[t][..., None], jnp.float32), sys.grad))
         r = [r[:, i] for i in range(4)]
@@ -279,7 +279,7 @@ def test_restart_gives_a_constrained_node_implicit_eulers_velocity_and_a_fresh_h
     zero = jnp.zeros_like(x)
     out = {}
     for restart in (False, True):
-        sys, par = system(nodes[order], inv[t], n_f, h=1 / 60, iterations=10, bdf2=True, restart=restart)
+        sys, par = pd_system(nodes[order], inv[t], n_f, h=1 / 60, iterations=10, bdf2=True, restart=restart)
         r = pd.start_rotation(pd.deformation(jnp.concatenate([x, k])[sys.tets], sys.grad))
         out[restart] = [np.asarray(a) for a in jax.tree.leaves(step(sys, par, x, v, k, k, zero, zero, r, hold, past))]
     (x0, v0, *_, ho0, _), (x1, v1, *_, ho1, hv1) = out[False], out[True]
@@ -355,7 +355,7 @@ def test_sparse_rows_and_conjugate_gradient_match_the_dense_inverse():
     free = np.arange(len(nodes)) >= nv  # the top layer kinematic
     order = np.concatenate([np.flatnonzero(free), np.flatnonzero(~free)])
     inv = np.argsort(order)
-    sys, _ = system(nodes[order], inv[t], int(free.sum()), alpha=15.0)
+    sys, _ = pd_system(nodes[order], inv[t], int(free.sum()), alpha=15.0)
     k = np.linalg.inv(np.asarray(sys.k_inv, np.float64))
     rng = np.random.default_rng(0)
     x = jnp.asarray(rng.normal(size=(int(free.sum()), 3, 2)), jnp.float32)
@@ -387,11 +387,11 @@ def test_a_batch_of_mixed_shapes_matches_each_shape_alone():
 
 
 def test_region_gradients_are_the_derivative_of_the_region_volumes():
-    """`pd.region_gradients` (the pressure's A) against autodiff of sum_t V_t det F_t per region, at rest."""
+    """`system.region_gradients` (the pressure's A) against autodiff of sum_t V_t det F_t per region, at rest."""
     nodes, t, _ = block(layers=2, n=2)
     n_f = 2 * 9  # the top two node layers
     group = (nodes[t].mean(1)[:, 0] > 0.05).astype(np.int32)  # two regions, split at x = 5 cm
-    sys, _ = system(nodes, t, n_f)
+    sys, _ = pd_system(nodes, t, n_f)
     x = jnp.asarray(nodes[..., None], jnp.float32)
 
     def volumes(xf):
@@ -401,7 +401,7 @@ def test_region_gradients_are_the_derivative_of_the_region_volumes():
 
     auto = np.asarray(jax.jacfwd(volumes)(x[:n_f]))[..., 0]  # (2, n_f, 3)
     dm = np.stack([nodes[t[:, c]] - nodes[t[:, 0]] for c in (1, 2, 3)], axis=-1)
-    a = pd.region_gradients(t, pd.gradients(np.linalg.inv(dm)), np.linalg.det(dm) / 6.0, group, 2, n_f)
+    a = system.region_gradients(t, system.gradients(np.linalg.inv(dm)), np.linalg.det(dm) / 6.0, group, 2, n_f)
     np.testing.assert_allclose(a.transpose(2, 0, 1), auto, atol=1e-6 * np.abs(auto).max())
     assert np.abs(a).max() > 0 and (np.abs(a).sum((0, 1)) > 0).all()
 
@@ -421,7 +421,7 @@ def test_region_pressure_holds_the_volume_a_load_squeezes_out():
     for iterations, pressure in ((7, 0.0), (7, 0.5), (30, 0.5)):
         par = pd.Params(h=1 / 60, iterations=iterations, alpha=20.0, volume_energy=True, pressure=pressure)
         lam = 2 * 3000.0 * 0.45 / 0.1
-        sys = pd.build_system(nodes, t, n_f, np.full(len(t), 3000.0), np.full(len(t), lam), 1000.0, par, group, 2)
+        sys = system.build_system(nodes, t, n_f, np.full(len(t), 3000.0), np.full(len(t), lam), 1000.0, par, group, 2)
         x, v, prs = x0, jnp.zeros_like(x0), None
         a = jnp.broadcast_to(jnp.asarray([0.0, -20.0, 0.0], jnp.float32)[None, :, None], x.shape)
         r = pd.start_rotation(pd.deformation(jnp.concatenate([x, xk])[sys.tets], sys.grad))

@@ -19,7 +19,7 @@ import numpy as np
 from jsoft.body import hostmath
 from jsoft.body.regions import Regions
 from jsoft.sim.tissue import TissueParams
-from jsoft.sim.volume import contact, pd, tets
+from jsoft.sim.volume import contact, pd, system, tets
 
 
 @dataclasses.dataclass(frozen=True)
@@ -132,14 +132,14 @@ class Layout(NamedTuple):
 
 
 class Shape(NamedTuple):
-    """Per-shape arrays for the scan (jnp), S = 1 or one shape per sequence (`stack`, as in pd.System):
-    sys (pd.System); rest (n, 3, S) rest nodes in solver order; weights (n, K) skinning weights of each
+    """Per-shape arrays for the scan (jnp), S = 1 or one shape per sequence (`stack`, as in system.System):
+    sys (system.System); rest (n, 3, S) rest nodes in solver order; weights (n, K) skinning weights of each
     node; skin (V,) solver index of each skin node; skin_free (V,) 1 where the skin vertex is simulated, 0
     where it is kinematic; reach (n_f, S) the free nodes' displacement limit, m (`VolumeConfig.reach`); inner (n_f,) the index among the kinematic nodes of the inner-surface
     node of each free node's vertex (the skinned normal and depth of the contact constraint); pairs: the
     body-body contact candidates (`contact.Pairs`; with contact_allowance, each shape its own)."""
 
-    sys: pd.System
+    sys: system.System
     rest: jax.Array
     weights: jax.Array
     skin: jax.Array
@@ -219,7 +219,7 @@ def shape_arrays(body, beta, params: TissueParams, lay: Layout, regions: Regions
     kept = inv[flesh.tets[lay.keep]]
     mu, lam = lame(flesh, params, lay, config)
     group = np.asarray(regions.label)[flesh.vertex[flesh.tets[lay.keep, 0]]]
-    sys = pd.build_system(flesh.nodes[lay.order], kept, int(lay.free.sum()), mu, lam, config.density,
+    sys = system.build_system(flesh.nodes[lay.order], kept, int(lay.free.sum()), mu, lam, config.density,
                           config.params(), group, len(regions.names))
     weights = np.asarray(body.weights, np.float32)[flesh.vertex[lay.order]]
     f32 = lambda a: jnp.asarray(np.asarray(a, np.float32))  # noqa: E731
@@ -239,7 +239,7 @@ def stack(shapes: Sequence[Shape]) -> Shape:
     shape stays unstacked (S = 1, the dense solve still applies)."""
     if all(s is shapes[0] for s in shapes):
         return shapes[0]
-    return shapes[0]._replace(sys=pd.stack([s.sys for s in shapes]),
+    return shapes[0]._replace(sys=system.stack([s.sys for s in shapes]),
                               rest=jnp.concatenate([s.rest for s in shapes], -1),
                               reach=jnp.concatenate([s.reach for s in shapes], -1),
                               pairs=contact.stack([s.pairs for s in shapes]))
