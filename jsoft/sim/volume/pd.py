@@ -452,7 +452,7 @@ def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r, hold=None, 
     if par.pressure and pressure is None:
         pressure = jnp.zeros(sys.group_volume.shape[:1] + x.shape[-1:], x.dtype)
     # The pressures are updated at the solves' iterates only: the prediction y (inertia and h^2 a_ext ahead)
-    # is no candidate solution, and a step at it left a settled body off its rest volume (measured).
+    # is no candidate solution (docs/measurements/volume.md, fifteenth round).
     f0, rot0, p0 = local(y, [r[:, i] for i in range(4)], pressure if par.pressure else None, update=False)
     xf, x_prev, omega, r, force, pressure = jax.lax.fori_loop(0, par.iterations - 1, body,
                                                               (y, y, jnp.ones((), x.dtype), rot0, f0, p0))

@@ -98,8 +98,8 @@ def build_system(rest_nodes, tets, num_free: int, mu, lam, density: float, param
     node_w = share / np.maximum(share.sum(1, keepdims=True), 1e-30)
     group = np.zeros(len(tets), np.int32) if group is None else np.asarray(group, np.int32)
     # The pressure's step uses the converged response: the volume term's tangent stiffness is lambda V,
-    # gamma x its PD weight, the rest of which the local step takes back over the iterations (the PD
-    # matrix's own response, one solve ahead, made a step 2-3x too long: the regions rang, measured).
+    # gamma x its PD weight, the rest of which the local step takes back over the iterations (with the PD
+    # matrix's own, one solve ahead, the steps were too long and the regions rang: volume.md, fifteenth round).
     schur_inv = np.zeros((num_groups, num_groups))
     if params.pressure:
         k_t = k - laplacian(tets, grad, w_v * (1.0 - params.gamma), n)[:num_free, :num_free]
