@@ -388,7 +388,7 @@ def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r, hold=None, 
     nodes applied after every global solve before `project` (body-body contact, `contact.push`);
     pressure: the regions' pressures (G, N) at the end of the previous step (the warm start; None: zero).
     Returns (x+, v+, det F (T, N) at x+, rotations, the history to pass as the next step's `past`, the
-    pressures; None with par.pressure 0).
+    pressures; with par.pressure 0 the `pressure` given, unchanged).
 
     BDF2 is the same minimisation with x, v replaced by (4 x - x_old) / 3, (4 v - v_old) / 3 and h by
     2 h / 3 (then v+ = (x+ - (4 x - x_old) / 3) / (2 h / 3)), so the constant matrix is built for 2 h / 3.
@@ -449,13 +449,14 @@ def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r, hold=None, 
         force, rot, prs = local(x_next, rot, prs)
         return x_next, xf, omega, rot, force, prs
 
-    if par.pressure and pressure is None:
-        pressure = jnp.zeros(sys.group_volume.shape[:1] + x.shape[-1:], x.dtype)
+    prs = None
+    if par.pressure:
+        prs = jnp.zeros(sys.group_volume.shape[:1] + x.shape[-1:], x.dtype) if pressure is None else pressure
     # The pressures are updated at the solves' iterates only: the prediction y (inertia and h^2 a_ext ahead)
     # is no candidate solution (docs/measurements/volume.md, fifteenth round).
-    f0, rot0, p0 = local(y, [r[:, i] for i in range(4)], pressure if par.pressure else None, update=False)
-    xf, x_prev, omega, r, force, pressure = jax.lax.fori_loop(0, par.iterations - 1, body,
-                                                              (y, y, jnp.ones((), x.dtype), rot0, f0, p0))
+    f0, rot0, p0 = local(y, [r[:, i] for i in range(4)], prs, update=False)
+    xf, x_prev, omega, r, force, prs = jax.lax.fori_loop(0, par.iterations - 1, body,
+                                                         (y, y, jnp.ones((), x.dtype), rot0, f0, p0))
     x_new, _, moved = solve(par.iterations - 1, xf, x_prev, omega, force, last=par.bdf2 and par.restart)
     j = det3(deformation(jnp.concatenate([x_new, xk_new])[sys.tets], sys.grad))
     v_new = (x_new - x) / h
@@ -463,4 +464,4 @@ def step(sys: System, par: Params, x, v, xk, xk_new, vhat, a_ext, r, hold=None, 
     if par.bdf2 and par.restart and (hold is not None or pre is not None):
         v_new = jnp.where(moved, (x_new - x_now) / par.h, v_new)
         history = (jnp.where(moved, x_new - par.h * v_new, x_now), jnp.where(moved, v_new, v_now))
-    return x_new, v_new, j, jnp.stack(r, 1), history, pressure
+    return x_new, v_new, j, jnp.stack(r, 1), history, prs if par.pressure else pressure

@@ -155,9 +155,8 @@ def _frame(cfg: VolumeConfig, shape: Shape, state: State, inputs):
                 depth if cfg.contact else jnp.full_like(depth, 1e3))
         pre = None if partners is None else (lambda xf: contact.push(xf, xk_new, shape.pairs, partners, pin))
         x_new, v_new, _, rot, (x_old, v_old), prs = pd.step(shape.sys, par, x, v, xk, xk_new, (xhat_new - xhat) / h,
-                                                            a_ext, rot, hold, (x_old, v_old), pre,
-                                                            prs if par.pressure else None)
-        return x_new, v_new, xk_new, xhat_new, rot, x_old, v_old, prs if par.pressure else carry[-1]
+                                                            a_ext, rot, hold, (x_old, v_old), pre, prs)
+        return x_new, v_new, xk_new, xhat_new, rot, x_old, v_old, prs
 
     x, v, xk, xhat, rot, x_old, v_old, prs = jax.lax.fori_loop(
         0, S, substep, (state.x, state.v, state.xk, state.xhat, state.rot, state.x_old, state.v_old, state.pressure))
@@ -171,16 +170,12 @@ def _frame(cfg: VolumeConfig, shape: Shape, state: State, inputs):
     delta = sum(cof[:, c] * u[:, c, None] for c in range(3)) / pd.det3(a_skin)[:, None, :]
     delta = delta * shape.skin_free[:, None, None]
     sys = shape.sys
-    onehot = jax.nn.one_hot(sys.group, sys.group_volume.shape[0], dtype=jnp.float32).T  # (G, T)
     vol_rest = jnp.maximum(sys.group_volume, 1e-30)
-
-    def region(det):  # (G, N) region volumes
-        return onehot @ (sys.volume * det)
 
     def change_of(vol, ref):  # (G, N) |V / V_ref - 1|
         return jnp.where(sys.group_volume > 0, jnp.abs(vol / jnp.maximum(ref, 1e-30) - 1.0), 0.0)
 
-    v_sim, v_skin = region(j), region(j_hat)
+    v_sim, v_skin = pd.region_volumes(sys, j), pd.region_volumes(sys, j_hat)
 
     speed2 = jnp.max(jnp.sum(v * v, axis=1), axis=0)  # (N,)
     finite = jnp.isfinite(speed2) & jnp.all(jnp.isfinite(delta), axis=(0, 1))
