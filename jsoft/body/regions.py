@@ -1,7 +1,8 @@
 """Anatomical regions painted on ANY body from its rig, rest normals and positions, and shape scores.
 
 Regions: breasts, lower belly, flanks, buttocks, thighs, posterior upper arms, chest / upper back,
-cheeks, calves; everything else is stiff. They are painted in three steps:
+cheeks (the lower face: cheeks, jowls and the fat under the jaw), calves; everything else is stiff. They
+are painted in three steps:
 
 1. every joint of the rig is mapped to a canonical body part (pelvis, spine, chest, thigh, shin, upper
    arm, ...) by its name; the CMU / MakeHuman cmu_mb rig of the default body, SMPL's 24 joints and the
@@ -271,7 +272,7 @@ def paint(body, beta=None, passes: int = 6) -> Regions:
     dom = np.array(PARTS)[np.argmax(pw, axis=1)]
     torso_w = pw[:, [PARTS.index(p) for p in TORSO_PARTS]].sum(1)
     x, y, z = verts.T
-    nx, _, nz = normals.T
+    nx, ny, nz = normals.T
     height = max(lm.top - lm.hip[1], 1e-3)
     tau = (y - lm.hip[1]) / height  # 0 at the hips, 1 at the shoulders
     xi = np.abs(x) / max(lm.half_width, 1e-3)  # 0 on the midline, 1 under the shoulder joints
@@ -290,7 +291,11 @@ def paint(body, beta=None, passes: int = 6) -> Regions:
     if lm.head is not None:
         eta = (y - lm.head[1]) / max(lm.head_top - lm.head[1], 1e-3)
         face_front = z > lm.head[2] + 0.35 * max(lm.head_top - lm.head[1], 1e-3)
-        put("cheeks", (dom == "head") & (eta > -0.05) & (eta < 0.38) & face_front & (nz > 0.1) & (np.abs(x) > 0.02))
+        cheek = (eta > -0.05) & face_front & (nz > 0.1) & (np.abs(x) > 0.02)
+        # below the cheekbones: the jowls beside the mouth and the fat under the jaw (the double chin)
+        jowl = (eta > -0.7) & (eta <= -0.05) & ((face_front & ((np.abs(x) > 0.02) | (eta < -0.2)))
+                                                | ((ny < -0.3) & (z > lm.head[2])))
+        put("cheeks", (dom == "head") & (eta < 0.38) & (cheek | jowl))
     put("breasts", torso & (tau > 0.5) & (tau < 0.88) & (nz > 0.3) & (xi > 0.12) & (xi < 0.8))
     put("chest", torso & (tau > 0.5) & (tau < 0.88) & (nz > 0.3) & (xi < 0.8))  # sternum strip
     put("upper_back", torso & (tau > 0.45) & (tau < 0.95) & (nz < -0.3) & (xi > 0.12) & (xi < 0.85))

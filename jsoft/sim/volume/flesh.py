@@ -37,10 +37,11 @@ class VolumeConfig:
     with BDF2 it damps the ringing of the stiff modes, which made 2x iterations change the offsets 10-40 %;
     through the whole PD matrix it over-damped the shear modes, docs/measurements/volume.md):
     Rayleigh, on the velocity relative to the skinning; gamma, chebyshev, polar, average, pressure:
-    see `pd.Params` (average = the F-bar volume term, which blew up on the default body: off; gamma 2/3 and
-    pressure 0.5, the regions' volumes held by a pressure each: chosen on the validation's clips for
-    fem.md's volume target at 7 iterations, volume.md fifteenth round); gravity:
-    the world-frame term about the rest-pose sag; burn_in: lead-in frames (the
+    see `pd.Params` (polar 1: one warm-started rotation refinement per local step, the convergence of 2 at
+    1.17x the speed, volume.md sixteenth round; average = the F-bar volume term, which blew up on the
+    default body: off; gamma 2/3 and pressure 0.5, the regions' volumes held by a pressure each: chosen
+    on the validation's clips for fem.md's volume target at 7 iterations, volume.md fifteenth round);
+    gravity: the world-frame term about the rest-pose sag; burn_in: lead-in frames (the
     motion's point reflection about frame 0, as in the surface model) dropped from the output; chunk:
     frames per compiled scan call; modulus_scale: multiplies mu = rho (4 h f)^2 (calibration: a one-layer
     region is not the infinite shear layer of that formula; 0.5 puts the measured free-decay frequencies,
@@ -76,7 +77,7 @@ class VolumeConfig:
     stiffness_damping: float = 0.005
     gamma: float = 2.0 / 3.0
     chebyshev: float = 0.8
-    polar: int = 2
+    polar: int = 1
     average: bool = False
     gravity: bool = True
     burn_in: int = 30
