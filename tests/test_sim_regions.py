@@ -44,6 +44,10 @@ def test_default_body_regions_sit_where_anatomy_says(default):
     assert facing["buttocks"][2] < -0.5 and facing["upper_back"][2] < -0.5 and facing["calves"][2] < -0.3
     assert j["LeftLeg"][1] < mid["thighs"][1] < j["LeftUpLeg"][1] and mid["calves"][1] < j["LeftLeg"][1]
     assert mid["cheeks"][1] > j["Head"][1] - 0.05
+    # the lower face: from the cheekbones down past the mouth (jowls) to the underside of the jaw
+    cheeks = reg.mask("cheeks")
+    assert v[cheeks, 1].max() > j["Head"][1] + 0.03 and v[cheeks, 1].min() < j["Head"][1] - 0.04
+    assert (cheeks & (n[:, 1] < -0.5)).sum() >= 10 and (v[cheeks, 2] > j["Head"][2]).all()
     # hands, feet, head top and shins are stiff; the blend keeps stiff vertices wholly stiff
     stiff = reg.mask("stiff")
     for joint in ("LeftHand", "LeftFoot"):
