@@ -349,6 +349,24 @@ def test_position_constraints_contact_reach_and_pin():
     assert pd.project(x, None) is x
 
 
+def test_side_bound_keeps_a_node_above_the_base_of_its_single_free_tets():
+    """pd.side_bound: free node 0 over two kinematic triangles in the plane z = 0 (listed with opposite
+    windings); kept at margin x its skinned height above them, moved along the base normal only."""
+    nodes = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
+    t = np.array([[0, 1, 2, 3], [0, 1, 3, 4]])
+    vol = [np.linalg.det(np.stack([nodes[r[c]] - nodes[r[0]] for c in (1, 2, 3)], -1)) for r in t]
+    t = np.array([r if v > 0 else r[[0, 2, 1, 3]] for r, v in zip(t, vol)])  # positive volumes
+    sys = system.build_system(nodes, t, 1, np.full(2, 3000.0), np.full(2, 3000.0), 1000.0, pd.Params(h=0.01))
+    assert np.asarray(sys.side_node).tolist() == [0, 0] and sorted(np.asarray(sys.side_slots)[0]) == [0, 1]
+    xk = jnp.asarray(nodes[1:])[..., None]  # (4, 3, 1) the kinematic nodes at rest
+    below, above = jnp.array([[0.2, 0.1, -0.3]])[..., None], jnp.array([[0.2, 0.1, 0.5]])[..., None]
+    for skinned, floor in ((1.0, 0.25), (-0.1, 0.0)):  # a skinning that crushes the tet: only the plane
+        planes = pd.side_planes(sys, xk, jnp.array([[0.0, 0.0, skinned]])[..., None], 0.25)
+        np.testing.assert_allclose(np.asarray(pd.side_bound(sys, below, planes))[0, :, 0], [0.2, 0.1, floor],
+                                   atol=1e-6)
+        np.testing.assert_allclose(np.asarray(pd.side_bound(sys, above, planes)), np.asarray(above), atol=0)
+
+
 def test_sparse_rows_and_conjugate_gradient_match_the_dense_inverse():
     """The sparse rows reproduce K (the Cholesky inverse's inverse) and CG converges to the dense solve."""
     nodes, t, nv = block(layers=2)

@@ -61,6 +61,9 @@ class VolumeConfig:
     belly / thigh contact too; contact_allowance: the rest pose's concave junctions act beyond their depth in
     each shape's own rest pose instead of being barred on the mean shape's (tissue_contact needs it: a heavy
     belly rests on the groin). Both are candidates, off by default (docs/measurements/volume.md).
+    side_margin: a free node is kept at least this fraction of its skinned height above the base of each
+    tet whose other three nodes are kinematic (`pd.side_bound`, after the body-body contact; 0 = off; a
+    candidate, off by default: volume.md sixteenth round).
     """
 
     layers: int = 1
@@ -95,6 +98,7 @@ class VolumeConfig:
     body_contact: bool = True
     tissue_contact: bool = False
     contact_allowance: bool = False
+    side_margin: float = 0.0
     restart: bool = True
     volume_energy: bool = True
     pressure: float = 0.5

@@ -153,7 +153,11 @@ def _frame(cfg: VolumeConfig, shape: Shape, state: State, inputs):
         pin_step = pin if S == 1 else 1.0 - (1.0 - pin) ** (1.0 / S)
         hold = (xhat_new, pin_step, shape.reach, axis / jnp.maximum(depth, 1e-9)[:, None, :],
                 depth if cfg.contact else jnp.full_like(depth, 1e3))
-        pre = None if partners is None else (lambda xf: contact.push(xf, xk_new, shape.pairs, partners, pin))
+        push = None if partners is None else (lambda xf: contact.push(xf, xk_new, shape.pairs, partners, pin))
+        pre = push
+        if cfg.side_margin:
+            planes = pd.side_planes(shape.sys, xk_new, xhat_new, cfg.side_margin)
+            pre = (lambda xf: pd.side_bound(shape.sys, xf if push is None else push(xf), planes))
         x_new, v_new, _, rot, (x_old, v_old), prs = pd.step(shape.sys, par, x, v, xk, xk_new, (xhat_new - xhat) / h,
                                                             a_ext, rot, hold, (x_old, v_old), pre, prs)
         return x_new, v_new, xk_new, xhat_new, rot, x_old, v_old, prs

@@ -30,7 +30,10 @@ class System(NamedTuple):
     the same matrix in sparse rows; volume (T, S) m^3; group (T,) int32 and group_volume (G, S) m^3 for
     per-region volume bookkeeping; schur_inv (G, G, S) the inverse of the regions' volume Schur complement
     A^T K^-1 A at rest (A: the free nodes' gradients of the region volumes; zero rows and columns for a
-    region without free nodes), the pressure's Newton step (`region_pressure`).
+    region without free nodes), the pressure's Newton step (`region_pressure`); side_node (B,), side_base
+    (B, 3) kinematic indices (solver index - n_f), side_sign (B,) +-1, side_slots (n_f, E') (padding B):
+    the tets with a single free node, their base and its orientation towards the free node at rest, and
+    each free node's such tets (`pd.side_bound`).
     """
 
     tets: jax.Array
@@ -49,6 +52,10 @@ class System(NamedTuple):
     group: jax.Array
     group_volume: jax.Array
     schur_inv: jax.Array
+    side_node: jax.Array
+    side_base: jax.Array
+    side_sign: jax.Array
+    side_slots: jax.Array
 
 
 def gradients(rest_inv) -> np.ndarray:
@@ -105,10 +112,25 @@ def build_system(rest_nodes, tets, num_free: int, mu, lam, density: float, param
         k_t = k - laplacian(tets, grad, w_v * (1.0 - params.gamma), n)[:num_free, :num_free]
         schur_inv = volume_schur_inv(k_t, region_gradients(tets, grad, vol, group, num_groups, num_free))
     f32 = lambda a: jnp.asarray(np.asarray(a, np.float32)[..., None])  # noqa: E731 (the sequence axis, S = 1)
+    side = [jnp.asarray(a) for a in single_free_tets(x, tets, num_free)]
     return System(jnp.asarray(tets), f32(grad), f32(w_s), f32(w_v), jnp.asarray(node_tets), f32(node_w),
                   jnp.asarray(corner_table[:num_free].astype(np.int32)), f32(node_mass[:num_free]),
                   jnp.asarray(np.asarray(k_inv, np.float32)), f32(diag), jnp.asarray(nbr), f32(off), f32(vol),
-                  jnp.asarray(group), f32(np.bincount(group, vol, minlength=num_groups)), f32(schur_inv))
+                  jnp.asarray(group), f32(np.bincount(group, vol, minlength=num_groups)), f32(schur_inv), *side)
+
+
+def single_free_tets(x, tets, num_free: int):
+    """The tets with one free node (the others kinematic), for `pd.side_bound`: node (B,), base (B, 3) as
+    kinematic indices, sign (B,) +-1 so that the base's normal (b1 - b0) x (b2 - b0) points to the free
+    node at rest (x (n, 3)), slots (n_f, E') each free node's such tets (padding B)."""
+    free = tets < num_free
+    pick = np.flatnonzero(free.sum(1) == 1)
+    node = tets[pick][free[pick]].astype(np.int32)
+    base = tets[pick][~free[pick]].reshape(len(pick), 3)
+    p = x[base]
+    sign = np.sign(np.einsum("bi,bi->b", np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]), x[node] - p[:, 0]))
+    slots = incidence(node, num_free)  # positions in node, padded with B
+    return node, (base - num_free).astype(np.int32), sign.astype(np.float32), slots.astype(np.int32)
 
 
 def region_gradients(tets, grad, vol, group, num_groups: int, num_free: int) -> np.ndarray:
@@ -135,7 +157,8 @@ def volume_schur_inv(k, a) -> np.ndarray:
     return out
 
 
-SHARED = ("tets", "node_tets", "corners", "k_inv", "k_nbr", "group")  # System fields without a sequence axis
+SHARED = ("tets", "node_tets", "corners", "k_inv", "k_nbr", "group", "side_node", "side_base", "side_sign",
+          "side_slots")  # System fields without a sequence axis
 
 
 def stack(systems) -> System:
