@@ -291,11 +291,14 @@ def paint(body, beta=None, passes: int = 6) -> Regions:
     if lm.head is not None:
         eta = (y - lm.head[1]) / max(lm.head_top - lm.head[1], 1e-3)
         face_front = z > lm.head[2] + 0.35 * max(lm.head_top - lm.head[1], 1e-3)
-        cheek = (eta > -0.05) & face_front & (nz > 0.1) & (np.abs(x) > 0.02)
-        # below the cheekbones: the jowls beside the mouth and the fat under the jaw (the double chin)
-        jowl = (eta > -0.7) & (eta <= -0.05) & ((face_front & ((np.abs(x) > 0.02) | (eta < -0.2)))
-                                                | ((ny < -0.3) & (z > lm.head[2])))
-        put("cheeks", (dom == "head") & (eta < 0.38) & (cheek | jowl))
+        off_midline = np.abs(x) > 0.02  # the nose and lips stay stiff
+        cheek = (eta > -0.05) & face_front & (nz > 0.1) & off_midline
+        # below the cheekbones: the jowls beside the mouth (the chin's midline too, below the lips) and the
+        # fat under the jaw (the double chin)
+        jowl = face_front & (off_midline | (eta < -0.2))
+        under_jaw = (ny < -0.3) & (z > lm.head[2])
+        lower = (eta > -0.7) & (eta <= -0.05) & (jowl | under_jaw)
+        put("cheeks", (dom == "head") & (eta < 0.38) & (cheek | lower))
     put("breasts", torso & (tau > 0.5) & (tau < 0.88) & (nz > 0.3) & (xi > 0.12) & (xi < 0.8))
     put("chest", torso & (tau > 0.5) & (tau < 0.88) & (nz > 0.3) & (xi < 0.8))  # sternum strip
     put("upper_back", torso & (tau > 0.45) & (tau < 0.95) & (nz < -0.3) & (xi > 0.12) & (xi < 0.85))

@@ -37,8 +37,8 @@ class VolumeConfig:
     with BDF2 it damps the ringing of the stiff modes, which made 2x iterations change the offsets 10-40 %;
     through the whole PD matrix it over-damped the shear modes, docs/measurements/volume.md):
     Rayleigh, on the velocity relative to the skinning; gamma, chebyshev, polar, average, pressure:
-    see `pd.Params` (polar 1: one warm-started rotation refinement per local step, the convergence of 2 at
-    1.17x the speed, volume.md sixteenth round; average = the F-bar volume term, which blew up on the
+    see `pd.Params` (polar 1: one warm-started rotation refinement per local step, the convergence of 2
+    and faster, volume.md sixteenth round; average = the F-bar volume term, which blew up on the
     default body: off; gamma 2/3 and pressure 0.5, the regions' volumes held by a pressure each: chosen
     on the validation's clips for fem.md's volume target at 7 iterations, volume.md fifteenth round);
     gravity: the world-frame term about the rest-pose sag; burn_in: lead-in frames (the

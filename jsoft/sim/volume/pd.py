@@ -368,28 +368,28 @@ def project(x, hold, slack: float = 1.0, pin: bool = True):
 
 
 def side_planes(sys: System, xk, xhat, margin: float):
-    """The bases of the single-free tets (`system.single_free_tets`) at the kinematic nodes xk (n_k, 3, N):
-    unit normals (B, 3, N) towards the free node, and the floor (B, N), n . x >= floor, that keeps the node
-    at least margin x the height its skinned place xhat (n_f, 3, N) has above the base (none where that
-    is below it)."""
+    """The bases of the single-free tets (`system.single_free_tets`) at the kinematic nodes xk (n_k, 3, N),
+    built once per step: unit normals (B + 1, 3, N) towards the free node (a zero row last, the slots'
+    padding), and the floor (B, N), n . x >= floor, that keeps the node at least margin x the height its
+    skinned place xhat (n_f, 3, N) has above the base (none where that is below it)."""
     p = xk[sys.side_base]  # (B, 3, 3, N)
     n = _cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]) * sys.side_sign[:, None, None]
     n = n * jax.lax.rsqrt(jnp.maximum(jnp.sum(n * n, axis=1, keepdims=True), 1e-30))
     base = jnp.sum(n * p[:, 0], axis=1)
-    return n, base + margin * jnp.maximum(jnp.sum(n * xhat[sys.side_node], axis=1) - base, 0.0)
+    floor = base + margin * jnp.maximum(jnp.sum(n * xhat[sys.side_node], axis=1) - base, 0.0)
+    return jnp.concatenate([n, jnp.zeros_like(n[:1])]), floor
 
 
 def side_bound(sys: System, x, planes):
     """The free nodes x (n_f, 3, N) moved up to the floor of their most violated single-free tet
     (`side_planes`): a node crossing the base of a tet whose other nodes are kinematic inverts it."""
     n, floor = planes
-    need = jnp.maximum(floor - jnp.sum(n * x[sys.side_node], axis=1), 0.0)  # (B, N)
+    need = jnp.maximum(floor - jnp.sum(n[:-1] * x[sys.side_node], axis=1), 0.0)  # (B, N)
     pad = jnp.concatenate([need, jnp.zeros_like(need[:1])])
     k = jnp.argmax(pad[sys.side_slots], axis=1)  # (n_f, N) the slot of the largest need
     tet = jnp.take_along_axis(sys.side_slots, k, axis=1)  # (n_f, N)
     col = jnp.arange(x.shape[-1])[None]
-    normal = jnp.concatenate([n, jnp.zeros_like(n[:1])])[tet, :, col]  # (n_f, N, 3)
-    return x + jnp.moveaxis(normal, -1, 1) * pad[tet, col][:, None, :]
+    return x + jnp.moveaxis(n[tet, :, col], -1, 1) * pad[tet, col][:, None, :]  # n[tet, :, col]: (n_f, N, 3)
 
 
 RESTART_TOL = 1e-6  # m: a constraint that moved a node by more than this restarts its BDF2 history
