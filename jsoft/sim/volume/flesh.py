@@ -62,8 +62,9 @@ class VolumeConfig:
     each shape's own rest pose instead of being barred on the mean shape's (tissue_contact needs it: a heavy
     belly rests on the groin). Both are candidates, off by default (docs/measurements/volume.md).
     side_margin: a free node is kept at least this fraction of its skinned height above the base of each
-    tet whose other three nodes are kinematic (`pd.side_bound`, after the body-body contact; 0 = off; a
-    candidate, off by default: volume.md sixteenth round).
+    tet whose other three nodes are kinematic (`pd.side_bound`, after the body-body contact; 0 = off): 0.1
+    took every such inversion away on the validation's clips (57-64 % of the engine's own) and moved the
+    offsets 1.0-1.5 %, volume.md sixteenth round.
     """
 
     layers: int = 1
@@ -98,7 +99,7 @@ class VolumeConfig:
     body_contact: bool = True
     tissue_contact: bool = False
     contact_allowance: bool = False
-    side_margin: float = 0.0
+    side_margin: float = 0.1
     restart: bool = True
     volume_energy: bool = True
     pressure: float = 0.5
