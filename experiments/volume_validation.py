@@ -60,7 +60,8 @@ class Budget(NamedTuple):
     clip_frames: frames of a dataset clip in the convergence, volume and fat-sweep runs; fat_motions: dataset
     clips in the fat sweep and the volume runs (a running one first, then a walk); still_frames: the
     constant-velocity run; bend_frames / settle_frames: the bent-forward hold and when it counts as settled;
-    contact_stride: every n-th frame of each sequence for the contact measure; decay_window: seconds of free
+    contact_stride: every n-th frame of each sequence for the contact measure (dense: the limbs' deepest
+    crossings last a few frames); decay_window: seconds of free
     decay after the root bump; ae_*: the autoencoder's sizes, Adam steps (0: PCA only), batch (32 trains
     more samples per second than 64 or more on 2 cores, measured) and training-frame stride; ar2_components:
     the AR(2)'s PCA code."""
@@ -71,7 +72,7 @@ class Budget(NamedTuple):
     settle_frames: int = 120
     fat_phis: tuple = (-2.0, -1.0, 0.0, 1.0, 2.0)
     fat_motions: int = 1
-    contact_stride: int = 30
+    contact_stride: int = 3
     decay_window: float = 2.1
     ae_sizes: tuple = (25, 50, 100)
     ae_steps: int = 400
