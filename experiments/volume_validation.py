@@ -61,10 +61,9 @@ class Budget(NamedTuple):
     clips in the fat sweep and the volume runs (a running one first, then a walk); still_frames: the
     constant-velocity run; bend_frames / settle_frames: the bent-forward hold and when it counts as settled;
     contact_stride: every n-th frame of each sequence for the contact measure (dense: the deepest contact
-    can last a few frames); decay_window: seconds of free
-    decay after the root bump; ae_*: the autoencoder's sizes, Adam steps (0: PCA only), batch (32 trains
-    more samples per second than 64 or more on 2 cores, measured) and training-frame stride; ar2_components:
-    the AR(2)'s PCA code."""
+    can last a few frames); decay_window: seconds of free decay after the root bump; ae_*: the
+    autoencoder's sizes, Adam steps (0: PCA only), batch (32 trains more samples per second than 64 or more
+    on 2 cores, measured) and training-frame stride; ar2_components: the AR(2)'s PCA code."""
 
     clip_frames: int = 120
     still_frames: int = 120
